@@ -92,8 +92,7 @@ def train_bc(config: BCTrainConfig, data: str | Path | Dataset | None, out: str 
     if not ctx.is_main:
         return {}
     model.eval()
-    metrics: dict[str, Any] = {"steps": result.step,
-                               **{f"final_train_{k}": v for k, v in result.terms.items()}}
+    metrics = result.summary()
     metrics.update({f"train_{k}": v for k, v in action_errors(model, train).items()})
     if len(val):
         metrics.update({f"val_{k}": v for k, v in action_errors(model, val).items()})

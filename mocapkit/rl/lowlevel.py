@@ -137,9 +137,8 @@ def train_lowlevel(config: LowLevelTrainConfig, clips: Sequence[Clip],
     if not ctx.is_main:
         return {}
     metrics: dict[str, Any] = {
-        "steps": fit.result.step,
+        **fit.result.summary(),
         "env_samples": fit.result.step * config.samples_per_step * ctx.world_size,
-        **{f"final_train_{k}": v for k, v in fit.result.terms.items()},
         **{f"eval_{k}": v for k, v in fit.evaluation.items()},
         **{f"zero_action_{k}": v for k, v in fit.zero_action.items() if k != "episodes"},
     }

@@ -68,6 +68,10 @@ class LoopResult:
     final_checkpoint: Any  # Path of checkpoints/final.pt
     terms: dict[str, float]  # loss terms averaged over the last log interval
 
+    def summary(self) -> dict[str, Any]:
+        """The head of every trainer's metrics.json: ``steps`` and the ``final_train_*`` terms."""
+        return {"steps": self.step, **{f"final_train_{k}": v for k, v in self.terms.items()}}
+
 
 def prepare_run(run: RunDir, config: TrainConfig, resume: bool, ctx: DistContext) -> None:
     """Every rank checks the directory; then rank 0 writes config.json."""

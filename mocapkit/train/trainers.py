@@ -29,7 +29,7 @@ from mocapkit.models.vae import MotionVAE, reconstruction_metrics
 from mocapkit.offline.models import OfflineBC  # also registers the ``bc`` config kind
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
 from mocapkit.train.distributed import DistContext, setup_distributed
-from mocapkit.train.loop import prepare_run, train_loop
+from mocapkit.train.loop import LoopResult, prepare_run, train_loop
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.sampling import collate_items, dataset_batches
 
@@ -42,21 +42,14 @@ def train_vae(config: VAETrainConfig, train_windows: Dataset, out: str | Path, *
     """Train the motion VAE; RUN/metrics.json gets ``train_mpjpe_cm`` / ``val_mpjpe_cm`` and the
     validation root-orientation and joint-angle errors, on whole clips ((T, 66) normalised
     features) encoded and decoded at once. Returns the metrics (rank 0; {} elsewhere)."""
-    ctx = ctx or setup_distributed(config.device)
-    run = RunDir(out)
-    prepare_run(run, config, resume, ctx)
-    torch.manual_seed(config.seed)
-    model = MotionVAE(config.model, feature_mean, feature_std)
     validate = (lambda m: {"mpjpe_cm": reconstruction_metrics(m, val_clips)["mpjpe_cm"]}
                 ) if val_clips else None
-    result = train_loop(model, dataset_batches(train_windows, config.batch_size, config.seed,
-                                               ctx.rank, ctx.world_size, config.num_workers),
-                        config, run, ctx, provenance=provenance, validate=validate,
-                        progress=progress)
+    model, result, run, ctx = _fit_on_windows(
+        lambda: MotionVAE(config.model, feature_mean, feature_std), config, train_windows, out,
+        resume=resume, ctx=ctx, provenance=provenance, validate=validate, progress=progress)
     if not ctx.is_main:
         return {}
-    metrics: dict[str, Any] = {"steps": result.step,
-                               **{f"final_train_{k}": v for k, v in result.terms.items()}}
+    metrics = result.summary()
     if train_clips:
         metrics["train_mpjpe_cm"] = reconstruction_metrics(model, train_clips)["mpjpe_cm"]
     if val_clips:
@@ -73,23 +66,16 @@ def train_prior(config: PriorTrainConfig, train_windows: Dataset, out: str | Pat
     """Train the latent prior; RUN/metrics.json gets ``val_nll_per_dim`` and, on the same
     validation windows and targets, the standard-normal and fitted-Gaussian baselines
     (fitted to ``train_latent_means`` (N, D), pre-tanh)."""
-    ctx = ctx or setup_distributed(config.device)
-    run = RunDir(out)
-    prepare_run(run, config, resume, ctx)
-    torch.manual_seed(config.seed)
-    model = LatentPrior(config.model)
     fitted = fit_gaussian(torch.as_tensor(train_latent_means, dtype=torch.float32))
     val_batches = (lambda: _batches(val_windows, config.batch_size)) if val_windows else None
     validate = (lambda m: {"nll_per_dim": prior_metrics(m, val_batches(), fitted)["nll_per_dim"]}
                 ) if val_batches else None
-    result = train_loop(model, dataset_batches(train_windows, config.batch_size, config.seed,
-                                               ctx.rank, ctx.world_size, config.num_workers),
-                        config, run, ctx, provenance=provenance, validate=validate,
-                        progress=progress)
+    model, result, run, ctx = _fit_on_windows(
+        lambda: LatentPrior(config.model), config, train_windows, out,
+        resume=resume, ctx=ctx, provenance=provenance, validate=validate, progress=progress)
     if not ctx.is_main:
         return {}
-    metrics: dict[str, Any] = {"steps": result.step,
-                               **{f"final_train_{k}": v for k, v in result.terms.items()}}
+    metrics = result.summary()
     if val_batches:
         model.eval()
         val = prior_metrics(model, val_batches(), fitted)
@@ -99,6 +85,25 @@ def train_prior(config: PriorTrainConfig, train_windows: Dataset, out: str | Pat
                         "val_frames": val["frames"]})
     run.write_metrics(metrics)
     return metrics
+
+
+def _fit_on_windows(build_model: Callable[[], nn.Module], config: VAETrainConfig | PriorTrainConfig,
+                    train_windows: Dataset, out: str | Path, *, resume: bool,
+                    ctx: DistContext | None, provenance: dict[str, str] | None,
+                    validate: Callable[[nn.Module], dict[str, float]] | None, progress: bool
+                    ) -> tuple[nn.Module, LoopResult, RunDir, DistContext]:
+    """What both trainers share: check and prepare RUN, build the model from ``config.seed``,
+    and train it on shuffled batches of ``train_windows`` (this rank's share)."""
+    ctx = ctx or setup_distributed(config.device)
+    run = RunDir(out)
+    prepare_run(run, config, resume, ctx)
+    torch.manual_seed(config.seed)
+    model = build_model()
+    batches = dataset_batches(train_windows, config.batch_size, config.seed, ctx.rank,
+                              ctx.world_size, config.num_workers)
+    result = train_loop(model, batches, config, run, ctx, provenance=provenance,
+                        validate=validate, progress=progress)
+    return model, result, run, ctx
 
 
 def _batches(dataset: Dataset, batch_size: int) -> Iterable[dict[str, Tensor]]:
