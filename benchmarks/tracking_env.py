@@ -29,9 +29,10 @@ import mujoco
 import numpy as np
 
 from mocapkit.clip import Clip
-from mocapkit.sources.synthetic import synthetic_clip
+from mocapkit.envs.dm_control_tracking import dm_control_tracking_env
 from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
-from mocapkit.shards.dm_control_h5 import read_clip_group, write_clip_group
+from mocapkit.shards.dm_control_h5 import read_clip_group, write_clips_file
+from mocapkit.sources.synthetic import synthetic_clip
 
 
 def load_clips(h5_path: str | None, num_clips: int) -> list[Clip]:
@@ -106,21 +107,10 @@ class DmControlRunner:
     """dm_control's MultiClipMocapTracking (comic reward) in a composer Environment."""
 
     def __init__(self, clips: list[Clip], seed: int, workdir: Path):
-        from dm_control import composer
-        from dm_control.locomotion.arenas import floors
-        from dm_control.locomotion.tasks.reference_pose import tracking, types
-        from dm_control.locomotion.walkers import cmu_humanoid
-
         path = workdir / "clips.h5"
-        with h5py.File(path, "w") as f:
-            for clip in clips:
-                write_clip_group(f, clip.clip_id, clip.dt, clip.arrays)
-        task = tracking.MultiClipMocapTracking(
-            walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(),
-            ref_path=str(path), ref_steps=(1, 2, 3, 4, 5), min_steps=10, reward_type="comic",
-            dataset=types.ClipCollection(ids=[clip.clip_id for clip in clips]))
-        self.env = composer.Environment(task, random_state=np.random.RandomState(seed),
-                                        strip_singleton_obs_buffer_dim=True)
+        write_clips_file(path, clips)
+        self.env = dm_control_tracking_env(path, [clip.clip_id for clip in clips], seed=seed,
+                                           strip_singleton_obs_buffer_dim=True)
         self.rng = np.random.default_rng(seed)
         self.env.reset()
 

@@ -89,12 +89,11 @@ def _guarded(name: str, body: Callable[[], str]) -> CheckResult:
 
 def _dm_control_tracking() -> str:
     import h5py
-    from dm_control import composer, mjcf
-    from dm_control.locomotion.arenas import floors
+    from dm_control import mjcf
     from dm_control.locomotion.mocap import loader
-    from dm_control.locomotion.tasks.reference_pose import tracking, types, utils
-    from dm_control.locomotion.walkers import cmu_humanoid
+    from dm_control.locomotion.tasks.reference_pose import utils
 
+    from mocapkit.envs.dm_control_tracking import dm_control_tracking_env
     from mocapkit.kinematics import v2020
     from mocapkit.shards import dm_control_h5
 
@@ -116,11 +115,7 @@ def _dm_control_tracking() -> str:
         with h5py.File(path, "w") as h5:
             dm_control_h5.write_clip_group(h5, "DOCTOR_REST", dt, features)
         trajectory = loader.HDF5TrajectoryLoader(str(path)).get_trajectory("DOCTOR_REST")
-        task = tracking.MultiClipMocapTracking(
-            walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(),
-            ref_path=str(path), dataset=types.ClipCollection(ids=("DOCTOR_REST",)),
-            ref_steps=(1, 2, 3, 4, 5), min_steps=1, reward_type="comic")
-        env = composer.Environment(task=task, random_state=np.random.RandomState(0))
+        env = dm_control_tracking_env(path, ["DOCTOR_REST"], min_steps=1)
         env.reset()
         timestep = env.step(np.zeros(v2020.NU))
     return (f"HDF5TrajectoryLoader read {trajectory.num_steps} steps; MultiClipMocapTracking "

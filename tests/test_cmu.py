@@ -467,11 +467,7 @@ def test_feet_on_the_ground_real_clip(bundled):
 
 
 def test_dm_control_tracking_accepts_a_converted_clip(tmp_path, bundled):
-    from dm_control import composer
-    from dm_control.locomotion.arenas import floors
-    from dm_control.locomotion.tasks.reference_pose import tracking, types
-    from dm_control.locomotion.walkers import cmu_humanoid
-
+    from mocapkit.envs.dm_control_tracking import dm_control_tracking_env
     from mocapkit.shards.dm_control_h5 import write_clip_group
 
     dt = 0.03
@@ -479,12 +475,7 @@ def test_dm_control_tracking_accepts_a_converted_clip(tmp_path, bundled):
     path = tmp_path / "clips.h5"
     with h5py.File(path, "w") as handle:
         write_clip_group(handle, bundled.clip_id, dt, features.compute_features(qpos, dt))
-    task = tracking.MultiClipMocapTracking(
-        walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(),
-        ref_path=str(path), ref_steps=(1, 2), dataset=types.ClipCollection(ids=(bundled.clip_id,)),
-        min_steps=10, reward_type="comic")
-
-    env = composer.Environment(task=task, random_state=np.random.RandomState(0))
+    env = dm_control_tracking_env(path, [bundled.clip_id], ref_steps=(1, 2))
     for _ in range(3):  # random start frames; reset raises if the initial error exceeds 1e-2
         env.reset()
     timestep = env.step(np.zeros(env.action_spec().shape))

@@ -65,11 +65,9 @@ def test_h5_round_trip_and_manifest(tmp_path, clips):
 
 
 def test_dm_control_reads_shards_and_tracking_task_initialises(tmp_path, clips):
-    from dm_control import composer
-    from dm_control.locomotion.arenas import floors
     from dm_control.locomotion.mocap import loader
-    from dm_control.locomotion.tasks.reference_pose import tracking, types
-    from dm_control.locomotion.walkers import cmu_humanoid
+
+    from mocapkit.envs.dm_control_tracking import dm_control_tracking_env
 
     dataset = write_motion(tmp_path / "ds", clips, shard_bytes=1)
     links = str(dataset.root / "dataset.h5")
@@ -80,11 +78,7 @@ def test_dm_control_reads_shards_and_tracking_task_initialises(tmp_path, clips):
     assert trajectory.num_steps == 75 and trajectory.dt == pytest.approx(0.03)
     np.testing.assert_allclose(trajectory.as_dict()["walker/joints"],
                                clips[1].arrays["joints"], atol=1e-12)
-    task = tracking.MultiClipMocapTracking(
-        walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(),
-        ref_path=links, dataset=types.ClipCollection(ids=tuple(c.clip_id for c in clips)),
-        ref_steps=(1, 2, 3, 4, 5), min_steps=1, reward_type="comic")
-    env = composer.Environment(task=task, random_state=np.random.RandomState(0))
+    env = dm_control_tracking_env(links, [c.clip_id for c in clips], min_steps=1)
     env.reset()  # raises if the initial tracking error exceeds 1e-2
     timestep = env.step(np.zeros(56))
     assert 0.0 < timestep.reward <= 1.0

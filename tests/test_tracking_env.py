@@ -23,24 +23,13 @@ def clips():
 
 def make_dm_control_env(clips, h5_path, seed):
     """dm_control's own tracking task on the same clips, read back through its HDF5 loader."""
-    import h5py
-    from dm_control import composer
-    from dm_control.locomotion.arenas import floors
-    from dm_control.locomotion.tasks.reference_pose import tracking, types
-    from dm_control.locomotion.walkers import cmu_humanoid
+    from mocapkit.envs.dm_control_tracking import dm_control_tracking_env
+    from mocapkit.shards.dm_control_h5 import write_clips_file
 
-    from mocapkit.shards.dm_control_h5 import write_clip_group
-
-    with h5py.File(h5_path, "w") as f:
-        for clip in clips:
-            write_clip_group(f, clip.clip_id, clip.dt, clip.arrays)
-    task = tracking.MultiClipMocapTracking(
-        walker=cmu_humanoid.CMUHumanoidPositionControlledV2020, arena=floors.Floor(),
-        ref_path=str(h5_path), ref_steps=(1, 2, 3, 4, 5), min_steps=10, reward_type="comic",
-        dataset=types.ClipCollection(ids=[clip.clip_id for clip in clips]))
-    env = composer.Environment(task, random_state=np.random.RandomState(seed),
-                               strip_singleton_obs_buffer_dim=True)
-    return env, task
+    write_clips_file(h5_path, clips)
+    env = dm_control_tracking_env(h5_path, [clip.clip_id for clip in clips], seed=seed,
+                                  strip_singleton_obs_buffer_dim=True)
+    return env, env.task
 
 
 def test_oracle_matches_dm_control(clips, tmp_path):

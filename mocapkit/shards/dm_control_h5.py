@@ -17,10 +17,13 @@ No dates are recorded (year/month/day are 0) so that the same input gives the sa
 from __future__ import annotations
 
 import functools
+from pathlib import Path
+from typing import Iterable
 
 import h5py
 import numpy as np
 
+from mocapkit.clip import Clip
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.features import DM_CONTROL_FEATURES
 
@@ -89,6 +92,13 @@ def write_clip_group(parent: h5py.Group, clip_id: str, dt: float,
         walker.create_dataset(name, data=values, **dataset_options(values.shape, 8, time_axis=1))
     group.create_group("props")
     return group
+
+
+def write_clips_file(path: str | Path, clips: Iterable[Clip]) -> None:
+    """A plain dm_control mocap file at ``path`` holding ``clips`` (no mocapkit groups)."""
+    with h5py.File(path, "w") as h5:
+        for clip in clips:
+            write_clip_group(h5, clip.clip_id, clip.dt, clip.arrays)
 
 
 def read_clip_group(group: h5py.Group) -> tuple[float, dict[str, np.ndarray]]:
