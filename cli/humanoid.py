@@ -12,6 +12,7 @@ from rich.table import Table
 
 from mocapkit.cli.common import console, parse_stages, reports_errors
 from mocapkit.errors import UsageError
+from mocapkit.fileio import is_occupied
 
 QUICKSTART_STAGES = ("convert", "train_vae", "encode", "train_prior", "sample")
 
@@ -80,7 +81,7 @@ def quickstart(
     from mocapkit.sources.cmu import bundled_clip
 
     source = out / "source"
-    if out.exists() and not (out / "pipeline.json").exists() and any(out.iterdir()):
+    if is_occupied(out) and not (out / "pipeline.json").exists():
         raise UsageError(f"--out {out} exists and is not a quickstart directory")
     source.mkdir(parents=True, exist_ok=True)
     amc, asf = bundled_clip()

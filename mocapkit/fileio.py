@@ -94,5 +94,11 @@ def write_json_atomic(path: str | Path, obj: Any, indent: int | None = 2) -> Non
         tmp.write_text(text)
 
 
+def is_occupied(path: str | Path) -> bool:
+    """Whether ``path`` is a file or a non-empty directory: an output not to write over."""
+    path = Path(path)
+    return path.exists() and (not path.is_dir() or any(path.iterdir()))
+
+
 def read_json(path: str | Path) -> Any:
     return json.loads(Path(path).read_text())

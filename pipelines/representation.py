@@ -28,7 +28,7 @@ import torch
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.data.windows import MotionWindows, Segment
 from mocapkit.errors import ProvenanceError, UsageError
-from mocapkit.fileio import read_json
+from mocapkit.fileio import is_occupied, read_json
 from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import FEATURES_KEY
 from mocapkit.shards.dataset import Dataset
@@ -151,7 +151,7 @@ def check_new_output(out: Path, overwrite: bool, inputs: Sequence[Path]) -> None
     for path in inputs:
         if out.resolve() == Path(path).resolve():
             raise UsageError(f"--out {out} is an input of this command")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+    if is_occupied(out) and not overwrite:
         raise UsageError(f"--out {out} exists and is not empty: choose another --out or pass "
                          "--overwrite")
 

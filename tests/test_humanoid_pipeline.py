@@ -70,6 +70,20 @@ def test_unknown_stage_is_a_usage_error(source, tmp_path):
     assert result.exit_code == 2 and "dance" in result.output
 
 
+
+@pytest.mark.parametrize("occupant", ["file", "foreign directory"])
+def test_quickstart_refuses_an_out_it_did_not_write(tmp_path, occupant):
+    out = tmp_path / "qs"
+    if occupant == "file":
+        out.write_text("not mine")
+    else:
+        out.mkdir()
+        (out / "notes.txt").write_text("not mine")
+    result = runner.invoke(app, ["quickstart", "--out", str(out)])
+    assert result.exit_code == 2
+    assert "is not a quickstart directory" in result.output
+    assert not (tmp_path / "qs" / "source").exists()
+
 @pytest.mark.slow
 def test_quickstart_end_to_end(tmp_path):
     result = runner.invoke(app, ["quickstart", "--out", str(tmp_path / "qs"), "--device", "cpu"])

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Sequence
 
 from mocapkit.errors import InputError, UsageError
+from mocapkit.fileio import is_occupied
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import Manifest, ShardEntry
 from mocapkit.shards.writer import (DEFAULT_SHARD_BYTES, FORMATS, DatasetWriter,
@@ -24,7 +25,7 @@ from mocapkit.shards.writer import (DEFAULT_SHARD_BYTES, FORMATS, DatasetWriter,
 def check_new_output(out: Path) -> None:
     """An output directory must not exist or be empty (UsageError otherwise)."""
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if is_occupied(out):
         raise UsageError(f"--out {out} already exists; choose a new directory")
 
 

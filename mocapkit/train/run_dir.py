@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from mocapkit.errors import UsageError
-from mocapkit.fileio import atomic_path, read_json, write_json_atomic
+from mocapkit.fileio import atomic_path, is_occupied, read_json, write_json_atomic
 from mocapkit.train.config import config_from_dict, config_to_dict
 
 FINAL = "final.pt"
@@ -52,7 +52,7 @@ class RunDir:
         """Refuse an existing non-empty directory without ``resume``, and a resume whose config
         differs from the stored one in anything but `RESUMABLE_CHANGES` (UsageError)."""
         if not resume:
-            if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            if is_occupied(self.path):
                 raise UsageError(f"{self.path} exists and is not empty: pass --resume to continue "
                                  "that run, or choose another --out")
             return
