@@ -68,8 +68,10 @@ def run_trainer(stage: Callable[..., dict[str, Any]], run: Path, device: str) ->
     ctx = setup_distributed(device)
     try:
         metrics = stage(ctx)
-    finally:
-        teardown_distributed()
+    except BaseException:
+        teardown_distributed(completed=False)
+        raise
+    teardown_distributed()
     if ctx.is_main:
         print_metrics(run, metrics)
     return metrics

@@ -362,11 +362,9 @@ def _ddp_worker(rank: int, world_size: int, port: int, out: str, result_dir: str
                       WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
     ctx = setup_distributed("cpu")
-    try:
-        model = _train_toy(ctx, out, batch_size=4)
-        torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
-    finally:
-        teardown_distributed()
+    model = _train_toy(ctx, out, batch_size=4)
+    torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
+    teardown_distributed()  # mp.spawn stops the other rank if this one raised
 
 
 def test_two_process_gloo_run_synchronises_gradients(tmp_path):

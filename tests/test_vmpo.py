@@ -234,13 +234,11 @@ def _ddp_worker(rank: int, world_size: int, port: int, out: str, config, clips, 
                       WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
     ctx = setup_distributed("cpu")
-    try:
-        run = RunDir(out)
-        prepare_run(run, config, False, ctx)
-        fit = fit_lowlevel(config, clips, latents, run, ctx, progress=False)
-        torch.save(fit.learner.state_dict(), os.path.join(results, f"rank{rank}.pt"))
-    finally:
-        teardown_distributed()
+    run = RunDir(out)
+    prepare_run(run, config, False, ctx)
+    fit = fit_lowlevel(config, clips, latents, run, ctx, progress=False)
+    torch.save(fit.learner.state_dict(), os.path.join(results, f"rank{rank}.pt"))
+    teardown_distributed()  # mp.spawn stops the other rank if this one raised
 
 
 def test_two_process_gloo_run_keeps_ranks_identical(clips, latents, tmp_path):

@@ -60,8 +60,13 @@ def setup_distributed(device: str = "auto") -> DistContext:
     return DistContext(rank, world_size, local_rank, torch_device)
 
 
-def teardown_distributed() -> None:
+def teardown_distributed(completed: bool = True) -> None:
+    """Leave the process group. After ``completed`` work, all ranks first meet at a barrier so
+    that none closes its connections while a peer still talks to it; after a failure they do
+    not (the other ranks may never arrive)."""
     if dist.is_initialized():
+        if completed:
+            dist.barrier()
         dist.destroy_process_group()
 
 
