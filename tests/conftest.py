@@ -55,6 +55,18 @@ def minari_root(tmp_path_factory):
         yield root
 
 
+def collect_and_import(env_id: str, dataset_id: str, out: Path, *, episodes: int,
+                       max_steps: int, seed: int) -> Path:
+    """A random-policy Minari dataset collected in the real ``env_id`` (under the
+    ``minari_root`` fixture's ``$MINARI_DATASETS_PATH``), imported as an offline dataset at
+    ``out``; returns ``out``."""
+    from mocapkit.offline.minari_io import collect, import_minari
+
+    collect(env_id, episodes=episodes, max_steps=max_steps, dataset_id=dataset_id, seed=seed)
+    import_minari(dataset_id, out)
+    return out
+
+
 @pytest.fixture(scope="session", autouse=True)
 def one_torch_thread():
     """One intra-op thread: CI machines have 2 cores, and torch's thread pool slows down many

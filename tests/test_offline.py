@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import collect_and_import
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
@@ -32,19 +33,17 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def antmaze(minari_root, tmp_path_factory):
     """3 random-policy AntMaze episodes of 30 steps, collected and imported."""
-    collect(ANTMAZE, episodes=3, max_steps=30, dataset_id="test/antmaze-random-v0", seed=3)
-    out = tmp_path_factory.mktemp("offline") / "antmaze"
-    import_minari("test/antmaze-random-v0", out)
-    return Dataset.open(out)
+    return Dataset.open(collect_and_import(
+        ANTMAZE, "test/antmaze-random-v0", tmp_path_factory.mktemp("offline") / "antmaze",
+        episodes=3, max_steps=30, seed=3))
 
 
 @pytest.fixture(scope="module")
 def kitchen(minari_root, tmp_path_factory):
     """2 random-policy Kitchen episodes of 12 steps, collected and imported."""
-    collect(KITCHEN, episodes=2, max_steps=12, dataset_id="test/kitchen-random-v0", seed=5)
-    out = tmp_path_factory.mktemp("offline") / "kitchen"
-    import_minari("test/kitchen-random-v0", out)
-    return Dataset.open(out)
+    return Dataset.open(collect_and_import(
+        KITCHEN, "test/kitchen-random-v0", tmp_path_factory.mktemp("offline") / "kitchen",
+        episodes=2, max_steps=12, seed=5))
 
 
 def _minari_leaves(tree, prefix=""):
@@ -331,9 +330,8 @@ def test_the_shared_train_loop_trains_bc(antmaze, tmp_path):
 def test_encoder_lets_bc_beat_predicting_zeros_on_held_out_episodes(minari_root, tmp_path):
     """Random actions are unpredictable from the state alone; the encoder sees the next 5
     observations, so pi(s, z) recovers them on episodes it never saw."""
-    collect(ANTMAZE, episodes=12, max_steps=100, dataset_id="test/antmaze-slow-v0", seed=0)
-    import_minari("test/antmaze-slow-v0", tmp_path / "ds")
-    dataset = Dataset.open(tmp_path / "ds")
+    dataset = Dataset.open(collect_and_import(ANTMAZE, "test/antmaze-slow-v0", tmp_path / "ds",
+                                              episodes=12, max_steps=100, seed=0))
     config = bc_config("antmaze", lr=1e-3)
     split = split_frames([(entry.id, entry.frames) for entry in dataset.clips])
     assert len(split.val) == 2  # >= 10 episodes: whole episodes (10 % of the steps) held out

@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from cli_helpers import invoke, one_line, read_log
+from conftest import collect_and_import
 from mocapkit.data.latents import check_encodes
 from mocapkit.models.prior import LatentPrior, PriorConfig
-from mocapkit.offline.minari_io import collect, import_minari
 from mocapkit.offline.models import OfflineBC, bc_config
 from mocapkit.offline.rollout import PriorLatents
 from mocapkit.offline.steps import OfflineSteps
@@ -37,17 +37,15 @@ def work(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def antmaze(minari_root, work) -> Path:
     """3 random-policy AntMaze episodes of 30 steps, collected and imported."""
-    collect(ANTMAZE, episodes=3, max_steps=30, dataset_id="pipe/antmaze-random-v0", seed=7)
-    import_minari("pipe/antmaze-random-v0", work / "antmaze")
-    return work / "antmaze"
+    return collect_and_import(ANTMAZE, "pipe/antmaze-random-v0", work / "antmaze", episodes=3,
+                              max_steps=30, seed=7)
 
 
 @pytest.fixture(scope="module")
 def kitchen(minari_root, work) -> Path:
     """2 random-policy Kitchen episodes of 12 steps, collected and imported."""
-    collect(KITCHEN, episodes=2, max_steps=12, dataset_id="pipe/kitchen-random-v0", seed=2)
-    import_minari("pipe/kitchen-random-v0", work / "kitchen")
-    return work / "kitchen"
+    return collect_and_import(KITCHEN, "pipe/kitchen-random-v0", work / "kitchen", episodes=2,
+                              max_steps=12, seed=2)
 
 
 @pytest.fixture(scope="module")
