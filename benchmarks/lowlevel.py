@@ -102,7 +102,7 @@ def main() -> None:
     base = LowLevelTrainConfig(steps=args.warmup + args.updates, batch_size=args.envs,
                                latent_dim=LATENT_DIM, log_every=1, checkpoint_every=10**9,
                                device=args.device, eval_envs=args.clips,
-                               torch_threads=args.threads)
+                               threads=args.threads)
     result: dict = {"env_alone_sps": round(env_alone_sps(clips, latents, base,
                                                          args.env_seconds), 1)}
     for hidden in (int(h) for h in args.sizes.split(",")):

@@ -54,7 +54,12 @@ app.command("quickstart")(humanoid.quickstart)
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point: OpenMP configured for the thread rule (`mocapkit.threads`),
+    Ctrl-C / SIGTERM stop any command within 2 s (`mocapkit.interrupts`)."""
+    from mocapkit import interrupts, threads
+
+    threads.configure_openmp()  # before anything imports torch
+    interrupts.install()
     app()
 
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import sys
+import inspect
+import signal
+import traceback
 from typing import Callable, Iterator, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.markup import escape
 
 from mocapkit.errors import MocapkitError, UsageError
 
@@ -20,43 +22,97 @@ EXIT_USAGE = 2  # bad flags, existing output, ...
 
 console = Console()
 err_console = Console(stderr=True)
+debug = False
+"""Whether the running command was given ``--debug`` (set by `command`)."""
 
 F = TypeVar("F", bound=Callable)
 
 
 def fail(message: str, code: int) -> "typer.Exit":
     """Print ``error: message`` on stderr (one line) and return the Exit to raise."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
-def reports_errors(func: F) -> F:
-    """Decorator for commands: `UsageError` -> exit 2, other `MocapkitError` -> exit 1, each
-    as one line naming the file and the problem; KeyboardInterrupt -> 130."""
+def _extra_option(name: str, flag: str, help: str) -> inspect.Parameter:
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=bool,
+                             default=typer.Option(False, flag, help=help))
 
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        try:
-            return func(*args, **kwargs)
-        except UsageError as err:
-            raise fail(str(err), EXIT_USAGE) from None
-        except MocapkitError as err:
-            raise fail(str(err), EXIT_REJECTED) from None
-        except KeyboardInterrupt:
-            err_console.print("interrupted")
-            sys.exit(130)
 
-    return wrapper  # type: ignore[return-value]
+_DEBUG = _extra_option("debug_flag", "--debug", "Show the full traceback of an unexpected error.")
+_WAIT = _extra_option("wait", "--wait", "If another process is writing the same output, wait "
+                      "for it to finish instead of failing.")
+_NO_VERIFY = _extra_option("no_verify", "--no-verify", "Skip the sha256 check of each shard "
+                           "against its manifest when it is first opened.")
+
+
+def command(*, writes: bool = False, reads: bool = False) -> Callable[[F], F]:
+    """Decorator for every command: adds ``--debug`` (and ``--wait`` to commands that write,
+    ``--no-verify`` to commands that read datasets) and turns errors into one line and an exit
+    code: `UsageError` 2 (an output another process writes included), other `MocapkitError` 1,
+    Ctrl-C / SIGTERM 130 / 143, anything else 1 as "an internal error (a bug)" with the
+    traceback under ``--debug``."""
+
+    def decorate(func: F) -> F:
+        @functools.wraps(func)
+        def wrapper(*args, debug_flag: bool = False, wait: bool = False,
+                    no_verify: bool = False, **kwargs):
+            global debug
+            from mocapkit import outputs
+            from mocapkit.shards import dataset
+
+            saved = outputs.wait_for_locks, dataset.verify_shards, debug
+            outputs.wait_for_locks, dataset.verify_shards, debug = wait, not no_verify, debug_flag
+            try:
+                return func(*args, **kwargs)
+            except (typer.Exit, typer.Abort, typer.TyperException):
+                raise
+            except UsageError as err:
+                raise fail(str(err), EXIT_USAGE) from None
+            except MocapkitError as err:
+                raise fail(str(err), EXIT_REJECTED) from None
+            except KeyboardInterrupt as err:
+                from mocapkit.interrupts import Interrupted
+
+                code = err.exit_code if isinstance(err, Interrupted) else 130
+                err_console.print(f"interrupted ({signal.Signals(code - 128).name}); outputs "
+                                  "left as they were", highlight=False)
+                raise typer.Exit(code) from None
+            except Exception as err:
+                if debug_flag:
+                    err_console.print(traceback.format_exc(), highlight=False, markup=False)
+                raise fail(bug_message(err), EXIT_REJECTED) from None
+            finally:
+                outputs.wait_for_locks, dataset.verify_shards, debug = saved
+
+        extra = [_DEBUG] + ([_WAIT] if writes else []) + ([_NO_VERIFY] if reads else [])
+        signature = inspect.signature(func, eval_str=True)
+        wrapper.__signature__ = signature.replace(
+            parameters=[*signature.parameters.values(), *extra])
+        wrapper.__annotations__ = {**func.__annotations__,
+                                   **{p.name: "bool" for p in extra}}
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
+
+
+def bug_message(err: BaseException) -> str:
+    """The one line for an unexpected exception."""
+    return (f"internal error (a bug in mocapkit; please report it): {type(err).__name__}: "
+            f"{err} (rerun with --debug for the traceback)")
 
 
 @contextlib.contextmanager
-def progress_bar(label: str) -> Iterator[Callable[[int, int], None]]:
-    """A transient ``label [bar] done/total eta`` bar; yields the ``progress(done, total)``
-    callback the library functions take."""
-    with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=console, transient=True) as bar:
-        task = bar.add_task(label, total=None)
-        yield lambda done, total: bar.update(task, completed=done, total=total)
+def progress_bar(label: str, unit: str = "items") -> Iterator[Callable[[int, int], None]]:
+    """A `mocapkit.progress.Progress` (a bar on a terminal, a line every 30 s elsewhere);
+    yields the ``progress(done, total)`` callback the library functions take."""
+    from mocapkit.progress import Progress
+
+    progress = Progress(label, unit=unit)
+    try:
+        yield lambda done, total: progress.update(done, total)
+    finally:
+        progress.close()
 
 
 def parse_stages(stages: str | None) -> list[str] | None:

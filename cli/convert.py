@@ -6,14 +6,18 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from mocapkit.cli.common import EXIT_OK, EXIT_REJECTED, console, progress_bar, reports_errors
+from mocapkit.cli import common
+from mocapkit.cli.common import (
+    EXIT_OK, EXIT_REJECTED, command, console, err_console, fail, progress_bar,
+)
 from mocapkit.errors import UsageError
 from mocapkit.sources.subsets import subset_names
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def convert(
     sources: list[Path] = typer.Argument(..., help="AMC / AMASS .npz / dm_control .h5 files or "
                                                    "folders (recursed)."),
@@ -56,9 +60,11 @@ def convert(
         shard_bytes=int(shard_mb * 1e6))
     if source_fps <= 0:
         raise UsageError("--source-fps must be positive")
-    with progress_bar("converting") as progress:
+    with progress_bar("converting", "files") as progress:
         result = run_convert(config, progress=progress)
     print_summary(result)
+    if not result.written:
+        raise fail(f"no clip converted: no dataset written to {out}", EXIT_REJECTED)
     raise typer.Exit(EXIT_REJECTED if result.rejected else EXIT_OK)
 
 
@@ -83,10 +89,13 @@ def print_summary(result) -> None:
             table.add_row(label, f"{reduce(values):.4g}")
     console.print(table)
     for rejection in result.rejected:
-        console.print(f"[red]rejected[/] {rejection.source}: {rejection.reason}", highlight=False)
+        console.print(f"[red]rejected[/] {escape(rejection.source)}: {escape(rejection.reason)}",
+                      highlight=False)
+        if rejection.bug and common.debug:
+            err_console.print(rejection.traceback, highlight=False, markup=False)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def merge(
     datasets: list[Path] = typer.Argument(..., help="Datasets to combine (same kind/features)."),
     out: Path = typer.Option(..., "--out", "-o", help="New output dataset directory."),

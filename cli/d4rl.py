@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from mocapkit.cli import train as train_cli
-from mocapkit.cli.common import console, parse_stages, progress_bar, reports_errors
+from mocapkit.cli.common import command, console, parse_stages, progress_bar
 from mocapkit.errors import UsageError
 
 app = typer.Typer(
@@ -21,7 +21,7 @@ app = typer.Typer(
 
 
 @app.command("collect")
-@reports_errors
+@command(writes=True)
 def collect(
     env_id: str = typer.Argument(..., help="AntMaze_* (e.g. AntMaze_Medium_Diverse_GR-v4) or "
                                            "FrankaKitchen-v1."),
@@ -48,7 +48,7 @@ def collect(
     """
     from mocapkit.offline.minari_io import collect as run_collect
 
-    with progress_bar("collecting") as progress:
+    with progress_bar("collecting", "episodes") as progress:
         folder = run_collect(env_id, episodes, max_steps, dataset_id, policy=policy, seed=seed,
                              progress=progress, prior=str(prior) if prior else None,
                              temperature=temperature)
@@ -57,7 +57,7 @@ def collect(
 
 
 @app.command("import")
-@reports_errors
+@command(writes=True)
 def import_(
     source: str = typer.Argument(..., help="Minari dataset id under $MINARI_DATASETS_PATH "
                                            "(default ~/.minari/datasets), e.g. "
@@ -76,13 +76,13 @@ def import_(
     """
     from mocapkit.offline.minari_io import import_minari
 
-    with progress_bar("importing") as progress:
+    with progress_bar("importing", "episodes") as progress:
         manifest = import_minari(source, out, shard_bytes=int(shard_mb * 1e6), progress=progress)
     console.print(f"imported {manifest.config['minari_dataset_id']}: {len(manifest.clips)} "
                   f"episodes, {manifest.total_frames:,} steps -> {out}", highlight=False)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def train_bc(
     data: Path = typer.Option(None, "--data", "-d", help="Offline dataset (from `mocapkit d4rl "
                               "import`)."),
@@ -98,6 +98,7 @@ def train_bc(
                                   ">= 10, else each episode's last 10 %)."),
     checkpoint_every: int = train_cli.CHECKPOINT_EVERY, eval_every: int = train_cli.EVAL_EVERY,
     log_every: int = train_cli.LOG_EVERY, workers: int = train_cli.WORKERS,
+    threads: int = train_cli.THREADS,
 ) -> None:
     """Train the encoder (next 5 observations -> latent) and the latent-conditioned BC policy
     jointly on an offline dataset (paper App. C.6: 0.2M steps, batch 256, Adam 3e-4, KL 1e-3;
@@ -130,13 +131,14 @@ def train_bc(
         base = bc_config(env)
     config = replace_config(base, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
                             device=device, val_clips=val_clips, checkpoint_every=checkpoint_every,
-                            eval_every=eval_every, log_every=log_every, num_workers=workers)
+                            eval_every=eval_every, log_every=log_every, num_workers=workers,
+                            threads=threads)
     train_cli.run_trainer(lambda ctx: run_train_bc(config, data, run, resume=resumed, ctx=ctx),
                           run, config.device)
 
 
 @app.command("eval")
-@reports_errors
+@command(writes=True, reads=True)
 def eval_(
     policy: Path = typer.Option(..., "--policy", help="train bc run directory."),
     prior: Path = typer.Option(None, "--prior", help="train prior run on this policy's "
@@ -215,7 +217,7 @@ _SEED = typer.Option(None, "--seed", help="Seed of both trainers (default 0).")
 _DEVICE = typer.Option(None, "--device", help="auto | cpu | cuda (default auto).")
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
                 bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE) -> None:
@@ -230,7 +232,7 @@ def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                  device)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
                 bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import EXIT_OK, EXIT_REJECTED, console, reports_errors
+from mocapkit.cli.common import EXIT_OK, EXIT_REJECTED, command, console
 
 
 def _inspect_json(dataset) -> dict:
@@ -34,7 +34,7 @@ def _inspect_json(dataset) -> dict:
     }
 
 
-@reports_errors
+@command()
 def inspect(
     path: Path = typer.Argument(..., help="Dataset directory, manifest.json, or one shard."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object (for scripts)."),
@@ -74,7 +74,7 @@ def inspect(
         console.print(stats)
 
 
-@reports_errors
+@command()
 def validate(
     path: Path = typer.Argument(..., help="Dataset directory or one shard."),
 ) -> None:
@@ -96,7 +96,7 @@ def validate(
     raise typer.Exit(EXIT_REJECTED)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def export(
     path: Path = typer.Argument(..., help="Dataset directory."),
     format: str = typer.Option(..., "--format", help="Target shard format: h5 or mcap."),

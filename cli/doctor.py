@@ -7,9 +7,10 @@ import json
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import EXIT_OK, EXIT_REJECTED, console
+from mocapkit.cli.common import EXIT_OK, EXIT_REJECTED, command, console
 
 
+@command()
 def doctor(
     as_json: bool = typer.Option(False, "--json", help="Print the results as one JSON object."),
 ) -> None:

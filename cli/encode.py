@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from mocapkit.cli.common import console, progress_bar, reports_errors
+from mocapkit.cli.common import command, console, progress_bar
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def encode(
     model: Path = typer.Option(..., "--model", "-m", help="Trained encoder run: a `train vae` "
                                "run (or an offline `train bc` run)."),
@@ -34,7 +34,7 @@ def encode(
     from mocapkit.shards.dataset import Dataset
     from mocapkit.shards.writer import parse_formats
 
-    with progress_bar("encoding") as progress:
+    with progress_bar("encoding", "clips") as progress:
         path = encode_stage(model, data, out, formats=parse_formats(format), device=device,
                             overwrite=overwrite, allow_other_data=allow_other_data,
                             progress=progress)

@@ -10,7 +10,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import console, parse_stages, reports_errors
+from mocapkit.cli.common import command, console, parse_stages
 from mocapkit.errors import UsageError
 from mocapkit.fileio import is_occupied
 
@@ -21,7 +21,7 @@ def _log(line: str) -> None:
     console.print(line, style="bold cyan", highlight=False, markup=False)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def run_humanoid(
     sources: list[Path] = typer.Option(..., "--source", "-s", help="Motion files or folders "
                                        "(AMC, AMASS .npz, dm_control .h5); repeatable."),
@@ -63,7 +63,7 @@ def run_humanoid(
     print_outputs(out, outcomes)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def quickstart(
     out: Path = typer.Option(..., "--out", "-o", help="Output directory (created)."),
     lowlevel: bool = typer.Option(False, "--lowlevel/--no-lowlevel", help="Also train a tiny "
@@ -77,6 +77,13 @@ def quickstart(
 
     Example: mocapkit quickstart --out runs/quickstart
     """
+    from mocapkit.outputs import output_lock
+
+    with output_lock(out):
+        _quickstart(out, lowlevel, device)
+
+
+def _quickstart(out: Path, lowlevel: bool, device: str) -> None:
     from mocapkit.pipelines import humanoid
     from mocapkit.sources.cmu import bundled_clip
 

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import typer
 
-from mocapkit.cli.common import reports_errors
+from mocapkit.cli.common import command
 from mocapkit.cli.train import (
-    CHECKPOINT_EVERY, DEVICE, LOG_EVERY, LR, OUT, RESUME, SEED, resolve_run, run_trainer,
+    CHECKPOINT_EVERY, DEVICE, LOG_EVERY, LR, OUT, RESUME, SEED, THREADS, resolve_run, run_trainer,
 )
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def train_lowlevel(
     data: Path = typer.Option(None, "--data", help="Motion dataset (from `mocapkit convert`): "
                               "the reference clips."),
@@ -42,6 +42,7 @@ def train_lowlevel(
     eval_every: int = typer.Option(None, "--eval-every", min=0, help="Updates between "
                                    "evaluations from clip starts logged to log.csv (0: at the "
                                    "end only)."),
+    threads: int = THREADS,
 ) -> None:
     """Train the low-level tracking policy with V-MPO on the batched V2020 tracking env.
 
@@ -66,6 +67,7 @@ def train_lowlevel(
         base, steps=steps, batch_size=envs, lr=lr, seed=seed, device=device, hidden=hidden,
         layers=layers, policy=policy, latent_offset=latent_offset, time_limit=time_limit,
         checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
+        threads=threads,
         **{"vmpo.unroll": unroll, "vmpo.target_update_period": target_update_period})
     run_trainer(lambda ctx: train_lowlevel_stage(data, latents, run, config, resume=resumed,
                                                  ctx=ctx), run, config.device)

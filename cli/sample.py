@@ -7,10 +7,10 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import console, reports_errors
+from mocapkit.cli.common import command, console
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def sample(
     prior: Path = typer.Option(..., "--prior", help="Trained prior run (`train prior`)."),
     vae: Path = typer.Option(None, "--vae", help="VAE run that decodes (default: the encoder "

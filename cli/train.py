@@ -14,7 +14,7 @@ from typing import Any, Callable
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import console, reports_errors
+from mocapkit.cli.common import command, console
 from mocapkit.errors import UsageError
 
 app = typer.Typer(
@@ -45,6 +45,8 @@ EVAL_EVERY = typer.Option(None, "--eval-every", min=0, help="Steps between valid
                           "logged to log.csv (0: at the end only).")
 LOG_EVERY = typer.Option(None, "--log-every", min=1, help="Steps between log.csv rows.")
 WORKERS = typer.Option(None, "--workers", min=0, help="DataLoader worker processes.")
+THREADS = typer.Option(None, "--threads", min=0, help="torch threads per process (0: by the "
+                       "work's size and the CPUs other processes keep busy; see README).")
 
 
 def resolve_run(out: Path | None, resume: Path | None) -> tuple[Path, bool]:
@@ -87,7 +89,7 @@ def print_metrics(run: Path, metrics: dict[str, Any]) -> None:
 
 
 @app.command("vae")
-@reports_errors
+@command(writes=True, reads=True)
 def vae(
     data: Path = typer.Option(None, "--data", help="Motion dataset (from `mocapkit convert`)."),
     out: Path = OUT, resume: Path = RESUME, steps: int = STEPS, batch_size: int = BATCH_SIZE,
@@ -103,6 +105,7 @@ def vae(
                                     "(paper: 0.2)."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
+    threads: int = THREADS,
 ) -> None:
     """Train the convolutional motion VAE (forward-kinematics loss) on a V2020 dataset.
 
@@ -123,14 +126,15 @@ def vae(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, window=window, warmup_steps=warmup_steps,
         checkpoint_every=checkpoint_every, eval_every=eval_every, log_every=log_every,
-        num_workers=workers, **{"model.latent_dim": latent_dim, "model.kl_weight": kl_weight,
+        num_workers=workers, threads=threads,
+        **{"model.latent_dim": latent_dim, "model.kl_weight": kl_weight,
                                 "model.channels": channels, "model.num_res_blocks": res_blocks})
     run_trainer(lambda ctx: train_vae_stage(data, run, config, resume=resumed, ctx=ctx), run,
                 config.device)
 
 
 @app.command("prior")
-@reports_errors
+@command(writes=True, reads=True)
 def prior(
     latents: Path = typer.Option(None, "--latents", help="Latent dataset (from `mocapkit "
                                  "encode`)."),
@@ -144,6 +148,7 @@ def prior(
                                          help="Entropy bonus weight."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
+    threads: int = THREADS,
 ) -> None:
     """Train the causal Transformer mixture prior on an encoded-latent dataset.
 
@@ -170,7 +175,7 @@ def prior(
     config = replace_config(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, warmup_steps=warmup_steps, checkpoint_every=checkpoint_every,
-        eval_every=eval_every, log_every=log_every, num_workers=workers,
+        eval_every=eval_every, log_every=log_every, num_workers=workers, threads=threads,
         **{"model.seq_len": seq_len, "model.num_layers": layers, "model.d_model": d_model,
            "model.num_components": components, "model.entropy_weight": entropy_weight})
     run_trainer(lambda ctx: train_prior_stage(latents, run, config, resume=resumed, ctx=ctx),

@@ -1,4 +1,5 @@
-"""Small file helpers: content hashes and atomic writes (temporary name, then rename)."""
+"""Small file helpers: content hashes, JSON, and atomic file writes (temporary name, then
+rename)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ import hashlib
 import json
 import os
 import re
-import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -51,27 +51,19 @@ def _json_default(obj: Any) -> Any:
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary sibling path; rename it onto ``path`` only if the block succeeds.
-
-    Works for files and directories. On an exception the temporary is removed, so a reader
-    never sees a half-written output.
-    """
+    """Yield a temporary sibling file name ``.<name>.<random>.tmp``; rename it onto ``path``
+    only if the block succeeds (on an exception it is removed), so a reader never sees a
+    half-written file. Directories: `mocapkit.outputs.make_staging_dir`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
-    os.unlink(tmp_name)
     tmp = Path(tmp_name)
     try:
         yield tmp
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path)
         os.replace(tmp, path)
     except BaseException:
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        elif tmp.exists():
-            tmp.unlink()
+        tmp.unlink(missing_ok=True)
         raise
 
 

@@ -11,12 +11,14 @@ equals a fresh run byte for byte.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
-from concurrent.futures import ProcessPoolExecutor
+import multiprocessing
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -24,6 +26,8 @@ from mocapkit import __version__
 from mocapkit.clip import Clip
 from mocapkit.errors import InputError, MocapkitError, UsageError
 from mocapkit.fileio import sha256_file, sha256_json
+from mocapkit.interrupts import raise_if_pending
+from mocapkit.outputs import writes
 from mocapkit.kinematics import features as kinematic_features
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.resample import check_dt
@@ -61,12 +65,21 @@ class ConvertConfig:
                 "mocapkit": __version__}
 
     def to_json(self) -> dict:
-        """The settings recorded in the manifest: all that shape the dataset. Not ``out`` (the
-        manifest lies in it), ``workers`` or ``strict`` (they never change the result), so the
-        same inputs give the same bytes wherever and however they are converted."""
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()
-                if k not in ("out", "workers", "strict")}
+        """The settings recorded in the manifest: all that shape the dataset, input paths
+        absolute. Not ``out`` (the manifest lies in it), ``workers`` or ``strict`` (they never
+        change the result), so the same inputs give the same bytes wherever and however they
+        are converted, from whatever working directory."""
+        settings = {k: list(v) if isinstance(v, tuple) else v
+                    for k, v in dataclasses.asdict(self).items()
+                    if k not in ("out", "workers", "strict")}
+        settings["sources"] = [_absolute(s) for s in self.sources]
+        settings["asf"] = _absolute(self.asf) if self.asf else None
+        settings["exclude"] = _absolute(self.exclude) if self.exclude else None
+        return settings
+
+
+def _absolute(path: str) -> str:
+    return str(Path(path).expanduser().resolve())
 
 
 @dataclass(frozen=True)
@@ -102,8 +115,14 @@ class SourceFile:
 
 @dataclass
 class Rejection:
+    """An input that did not convert: ``reason`` names the file at fault when it is not the
+    source itself (its skeleton); ``bug`` marks an unexpected exception (an internal error,
+    not a bad input), with its ``traceback``."""
+
     source: str
     reason: str
+    bug: bool = False
+    traceback: str | None = None
 
 
 @dataclass
@@ -118,6 +137,7 @@ class ConvertResult:
     frames: int = 0
     seconds: float = 0.0
     reports: dict[str, dict] = field(default_factory=dict)
+    written: bool = False  # False: no clip converted, no dataset written
 
 
 def source_format(path: Path) -> str | None:
@@ -302,20 +322,34 @@ def _reshard_dm_control(source: SourceFile, config: ConvertConfig) -> Iterator[C
                                    source, info, {}, CMU_LICENSE, CMU_CITATION, place=False)
 
 
+def input_rejection(source: SourceFile, err: MocapkitError) -> Rejection:
+    """A bad input: the problem, prefixed by the file at fault when it is another one (the
+    ASF of an AMC)."""
+    path = getattr(err, "path", None)
+    if path is None or Path(path).resolve() == source.path:
+        return Rejection(source.relative, getattr(err, "problem", str(err)))
+    return Rejection(source.relative, str(err))
+
+
 def _convert_task(args: tuple[SourceFile, ConvertConfig]) -> tuple[list[Clip], Rejection | None]:
     source, config = args
     try:
         return convert_file(source, config), None
     except MocapkitError as err:
-        return [], Rejection(source.relative, getattr(err, "problem", str(err)))
-    except Exception as err:  # a bad file must never abort the others
-        return [], Rejection(source.relative, f"{type(err).__name__}: {err}")
+        return [], input_rejection(source, err)
+    except Exception as err:  # a bug must not abort the other files either; it is told apart
+        return [], Rejection(source.relative, f"internal error (a bug in mocapkit; please "
+                             f"report it): {type(err).__name__}: {err}", bug=True,
+                             traceback=traceback.format_exc())
 
 
 # -- a dataset ----------------------------------------------------------------------------------
+@writes("config.out")
 def run_convert(config: ConvertConfig,
                 progress: Callable[[int, int], None] | None = None) -> ConvertResult:
-    """Convert ``config.sources`` into the dataset ``config.out`` (see module docstring)."""
+    """Convert ``config.sources`` into the dataset ``config.out`` (see module docstring),
+    holding its output lock. When no clip converts nor is reused, nothing is written (an
+    existing output stays as it was) and ``result.written`` is False."""
     config.dt = check_dt(config.dt)
     out = Path(config.out)
     if out.exists() and not out.is_dir():
@@ -343,7 +377,7 @@ def run_convert(config: ConvertConfig,
         except MocapkitError as err:
             if config.strict:
                 raise
-            result.rejected.append(Rejection(source.relative, getattr(err, "problem", str(err))))
+            result.rejected.append(input_rejection(source, err))
             continue
         old = previous.get(source.relative)
         if old is not None and old[0] == key:
@@ -358,41 +392,53 @@ def run_convert(config: ConvertConfig,
                 clips[clip_id] = (None, key)
                 result.reused.append(clip_id)
     done = 0
-    for (source, key), (new_clips, rejection) in zip(todo, _map(todo, config)):
-        done += 1
-        if progress:
-            progress(done, len(todo))
-        if rejection is not None:
-            if config.strict:
-                raise InputError(source.path, rejection.reason)
-            result.rejected.append(rejection)
-            continue
-        for clip in new_clips:
-            if not keep(clip.clip_id):
-                result.filtered += 1
+    converted = _map(todo, config)
+    with contextlib.closing(converted):
+        for (source, key), (new_clips, rejection) in zip(todo, converted):
+            raise_if_pending()
+            done += 1
+            if progress:
+                progress(done, len(todo))
+            if rejection is not None:
+                if config.strict:
+                    raise InputError(source.path, rejection.reason)
+                result.rejected.append(rejection)
                 continue
-            if clip.clip_id in clips:
-                result.rejected.append(Rejection(source.relative,
-                                                 f"duplicate clip id {clip.clip_id}"))
-                continue
-            clips[clip.clip_id] = (clip, key)
-            result.converted.append(clip.clip_id)
+            for clip in new_clips:
+                if not keep(clip.clip_id):
+                    result.filtered += 1
+                    continue
+                if clip.clip_id in clips:
+                    result.rejected.append(Rejection(source.relative,
+                                                     f"duplicate clip id {clip.clip_id}"))
+                    continue
+                clips[clip.clip_id] = (clip, key)
+                result.converted.append(clip.clip_id)
+    if not clips:
+        return result  # nothing to write: no dataset (and an existing one stays)
     _write_dataset(out, clips, config)
+    result.written = True
     return _summarise(result, out)
 
 
-def _map(todo: list[tuple[SourceFile, str]], config: ConvertConfig) -> Iterable:
+def _map(todo: list[tuple[SourceFile, str]], config: ConvertConfig) -> Iterator:
     tasks = [(source, config) for source, _ in todo]
     workers = max(1, min(config.workers, len(tasks)))
     if workers == 1:
-        return map(_convert_task, tasks)
-    pool = ProcessPoolExecutor(max_workers=workers)
-    return _closing_map(pool, tasks)
+        return (_convert_task(task) for task in tasks)
+    return _pool_map(workers, tasks)
 
 
-def _closing_map(pool: ProcessPoolExecutor, tasks: list) -> Iterator:
-    with pool:
-        yield from pool.map(_convert_task, tasks, chunksize=1)
+def _pool_map(workers: int, tasks: list) -> Iterator:
+    """``_convert_task`` over ``tasks`` in worker processes, in order; the workers are killed
+    at once when the consumer stops (an interrupt, an error), not waited for."""
+    pool = multiprocessing.get_context("fork").Pool(workers)
+    try:
+        yield from pool.imap(_convert_task, tasks, chunksize=1)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
 
 
 def _subset_filter(config: ConvertConfig) -> Callable[[str], bool]:

@@ -26,6 +26,7 @@ from typing import Any, Callable, Sequence
 from mocapkit.data.latents import latent_dim
 from mocapkit.errors import InputError
 from mocapkit.fileio import sha256_file, write_json_atomic
+from mocapkit.outputs import writes
 from mocapkit.pipelines.convert import ConvertConfig, discover, run_convert
 from mocapkit.pipelines.representation import (
     SampleConfig, default_prior_config, encode_stage, sample_stage, train_prior_stage,
@@ -109,6 +110,8 @@ def stages(config: HumanoidConfig) -> list[Stage]:
         if result.rejected:
             first = result.rejected[0]
             raise InputError(first.source, first.reason)
+        if not result.written:
+            raise InputError(", ".join(config.sources), "no motion file found to convert")
         return {"data": str(data)}
 
     def run_vae() -> dict[str, str]:
@@ -174,6 +177,7 @@ def stages(config: HumanoidConfig) -> list[Stage]:
     ]
 
 
+@writes("config.out")
 def run(config: HumanoidConfig, selected: Sequence[str] | None = None,
         log: Callable[[str], None] = print) -> list[StageOutcome]:
     """Run (or continue) the pipeline in ``config.out``; ``selected`` limits it to some

@@ -18,12 +18,14 @@ import numpy as np
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.envs.references import REFERENCE_FEATURES
 from mocapkit.errors import UsageError
+from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
 from mocapkit.rl.lowlevel import LowLevelTrainConfig, train_lowlevel
 from mocapkit.train import provenance
 from mocapkit.train.distributed import DistContext
 
 
+@writes("out")
 def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, out: str | Path,
                          config: LowLevelTrainConfig, resume: bool = False, *,
                          progress: bool = True, ctx: DistContext | None = None

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from mocapkit.fileio import sha256_file
+from mocapkit.outputs import writes
 from mocapkit.offline.models import BCTrainConfig, bc_config, resolve_bc_config
 from mocapkit.pipelines.representation import (
     default_prior_config, encode_stage, train_prior_stage,
@@ -130,6 +131,7 @@ def stages(config: OfflinePipelineConfig) -> list[Stage]:
             Stage("encode", encode_key, run_encode), Stage("train_prior", prior_key, run_prior)]
 
 
+@writes("config.out")
 def run(config: OfflinePipelineConfig, selected: Sequence[str] | None = None,
         log: Callable[[str], None] = print) -> list[StageOutcome]:
     """Run (or continue) the pipeline in ``config.out``; ``selected`` limits it to some stages."""

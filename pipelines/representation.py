@@ -27,10 +27,11 @@ import torch
 
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.data.windows import MotionWindows, Segment
-from mocapkit.errors import ProvenanceError, UsageError
+from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import is_occupied, read_json
 from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import FEATURES_KEY
+from mocapkit.outputs import writes
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
 from mocapkit.train import provenance
@@ -54,6 +55,8 @@ def open_dataset(path: str | Path, kind: str, what: str) -> Dataset:
                          "not a single shard")
     if dataset.kind != kind:
         raise UsageError(f"{what} {path} is a {dataset.kind} dataset, expected {kind}")
+    if not dataset.clips:
+        raise InputError(dataset.root, "the dataset holds no clips")
     return dataset
 
 
@@ -100,6 +103,7 @@ def _run_provenance_check(recorded: dict[str, str], actual: dict[str, str], what
 
 
 # -- train vae ----------------------------------------------------------------------------------
+@writes("out")
 def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainConfig,
                     resume: bool = False, *, progress: bool = True,
                     ctx: DistContext | None = None) -> dict[str, Any]:
@@ -156,6 +160,7 @@ def check_new_output(out: Path, overwrite: bool, inputs: Sequence[Path]) -> None
                          "--overwrite")
 
 
+@writes("out")
 def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path, *,
                  formats: Sequence[str] = FORMATS, device: str = "cpu", overwrite: bool = False,
                  allow_other_data: bool = False, progress: Progress | None = None) -> Path:
@@ -221,6 +226,7 @@ def default_prior_config(latents: str | Path | Dataset) -> PriorTrainConfig:
     return PriorTrainConfig(model=model)
 
 
+@writes("out")
 def train_prior_stage(latents: str | Path | None, out: str | Path, config: PriorTrainConfig,
                       resume: bool = False, *, progress: bool = True,
                       ctx: DistContext | None = None) -> dict[str, Any]:
@@ -331,6 +337,7 @@ def check_sample_provenance(prior: TrainedModel, vae: TrainedModel, dataset: Dat
                               f"latents, VAE {vae_run} has {vae.config.model.latent_dim}")
 
 
+@writes("config.out")
 def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
     """Continue a real clip with the prior, decode with the VAE and write the continuations as
     a V2020 `motion` dataset at ``config.out``: clip ``<CLIP>_from<FRAME>_sample<k>`` holds the

@@ -12,6 +12,13 @@ import pytest
 
 warnings.filterwarnings("ignore", message=".*DISPLAY environment variable.*")
 os.environ.setdefault("MUJOCO_GL", "disable")
+# One torch thread for every trainer (the thread rule's override): CI machines have 2 cores, and
+# a second thread slows down many times over when another process (a DDP peer, a DataLoader
+# worker, a subprocess under test) competes for them. OpenMP is configured before torch loads.
+os.environ.setdefault("MOCAPKIT_THREADS", "1")
+from mocapkit.threads import configure_openmp  # noqa: E402
+
+configure_openmp()
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("MOCAPKIT_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -69,8 +76,7 @@ def collect_and_import(env_id: str, dataset_id: str, out: Path, *, episodes: int
 
 @pytest.fixture(scope="session", autouse=True)
 def one_torch_thread():
-    """One intra-op thread: CI machines have 2 cores, and torch's thread pool slows down many
-    times over when another process (a DDP peer, a DataLoader worker) competes for them."""
+    """One intra-op thread for code outside the trainers too (see MOCAPKIT_THREADS above)."""
     import torch
 
     threads = torch.get_num_threads()

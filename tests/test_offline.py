@@ -81,8 +81,8 @@ def test_collect_writes_a_real_minari_dataset_deterministically(antmaze, minari_
                                   episodes[0].observations["observation"])
     with pytest.raises(UsageError, match="already exists"):
         collect(ANTMAZE, episodes=1, max_steps=5, dataset_id="test/antmaze-again-v0")
-    for bad in ("no version", "t/one-letter-namespace-v0"):  # Minari's rule, checked first
-        with pytest.raises(UsageError, match="namespace/name-v0"):
+    for bad in ("no version", "badid", "t/one-letter-namespace-v0"):  # Minari's rule too
+        with pytest.raises(UsageError, match="namespace/name-vN"):
             collect(ANTMAZE, episodes=1, max_steps=5, dataset_id=bad)
 
 

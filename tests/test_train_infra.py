@@ -3,6 +3,8 @@ exact resume, provenance, and 2-process data-parallel training with gloo."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import csv
 import json
 import os
@@ -198,7 +200,8 @@ def test_train_vae_writes_the_run_directory(tmp_path):
                         val_clips=[data.features[2]],
                         provenance={"data_manifest_sha256": "ab" * 32}, progress=False)
     run = RunDir(tmp_path / "run")
-    assert run.read_config() == small_vae_config()
+    # the resolved config, with what the thread rule chose (MOCAPKIT_THREADS=1 under the tests)
+    assert run.read_config() == dataclasses.replace(small_vae_config(), threads_chosen=1)
     assert {"train_mpjpe_cm", "val_mpjpe_cm", "val_root_orientation_error_deg",
             "val_joint_angle_error_deg"} <= set(metrics)
     assert json.loads(run.metrics_path.read_text()) == pytest.approx(metrics)

@@ -20,6 +20,7 @@ import torch
 from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import write_json_atomic
 from mocapkit.offline.models import OfflineBC
+from mocapkit.outputs import writes
 from mocapkit.offline.rollout import (
     PriorLatents, ReenactmentLatents, RolloutResult, numpy_policy, rollout,
 )
@@ -82,6 +83,7 @@ def load_bc(run: str | Path, device: str | torch.device = "cpu") -> TrainedModel
     return trained
 
 
+@writes("policy_run")
 def evaluate(policy_run: str | Path, prior_run: str | Path | None = None, episodes: int = 10,
              seed: int = 0, data: str | Path | None = None, max_steps: int | None = None,
              temperature: float = 1.0, device: str = "cpu",

@@ -17,6 +17,7 @@ its desired goal (the environment's own completion test).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import re
@@ -32,6 +33,7 @@ from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import sha256_bytes, sha256_file
 from mocapkit.offline.envs import env_dt, env_family, make_env, make_env_from_spec
+from mocapkit.outputs import discard_staging, make_staging_dir, output_lock, writes
 from mocapkit.shards.manifest import Manifest
 from mocapkit.shards.writer import DEFAULT_SHARD_BYTES, DatasetWriter
 
@@ -57,14 +59,16 @@ def check_dataset_id(dataset_id: str) -> None:
     characters); UsageError otherwise."""
     from minari.dataset.minari_dataset import parse_dataset_id
 
-    try:
-        parse_dataset_id(dataset_id)
-        valid = bool(_DATASET_ID.match(dataset_id))
-    except ValueError:
-        valid = False
+    valid = bool(_DATASET_ID.match(dataset_id))
+    if valid:
+        try:
+            parse_dataset_id(dataset_id)
+        except (ValueError, TypeError):
+            valid = False
     if not valid:
-        raise UsageError(f"dataset id {dataset_id!r} must look like namespace/name-v0 (a "
-                         "namespace of at least two characters, a version)")
+        raise UsageError(f"--dataset-id {dataset_id!r} must have the format namespace/name-vN "
+                         "(e.g. local/antmaze-medium-v0; a namespace of at least two "
+                         "characters, a version number)")
 
 
 # -- collect ----------------------------------------------------------------------------------
@@ -82,8 +86,6 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
     ``policy`` is ``random`` or a ``train bc`` run directory (`rollout.TrainedActor`: a random
     latent per episode, or latents sampled from the ``prior`` run). Returns the dataset folder.
     """
-    import minari
-
     check_dataset_id(dataset_id)
     if episodes < 1 or max_steps < 1:
         raise UsageError("--episodes and --max-steps must be at least 1")
@@ -92,9 +94,20 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
     if prior is not None and policy in POLICIES:
         raise UsageError("--prior needs --policy RUN (a train bc run)")
     folder = minari_root() / dataset_id
-    if folder.exists():
-        raise UsageError(f"Minari dataset {dataset_id} already exists at {folder}; choose "
-                         f"another id or delete it (minari delete {dataset_id})")
+    with output_lock(folder):
+        if folder.exists():
+            raise UsageError(f"Minari dataset {dataset_id} already exists at {folder}; choose "
+                             f"another id or delete it (minari delete {dataset_id})")
+        _collect(env_id, episodes, max_steps, dataset_id, policy, seed, progress, prior,
+                 temperature)
+    return folder
+
+
+def _collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy: str,
+             seed: int, progress: Progress | None, prior: str | None, temperature: float
+             ) -> None:
+    import minari
+
     family = env_family(env_id)
     env = make_env(env_id)
     try:
@@ -115,8 +128,8 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
                                             record_info))
             if progress:
                 progress(index + 1, episodes)
-        with warnings.catch_warnings():  # Minari nags about unset optional metadata
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(), staged_minari_dataset(dataset_id):
+            warnings.simplefilter("ignore")  # Minari nags about unset optional metadata
             minari.create_dataset_from_buffers(
                 dataset_id, buffers, env=env, algorithm_name=(
                     "random policy" if policy in POLICIES else
@@ -128,7 +141,26 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
                 requirements=_requirements())
     finally:
         env.close()
-    return folder
+
+
+@contextlib.contextmanager
+def staged_minari_dataset(dataset_id: str) -> Iterator[None]:
+    """Minari writes the dataset ``dataset_id`` inside the block into a hidden staging root
+    (``$MINARI_DATASETS_PATH`` pointed there); it is moved under the real root only when the
+    block completes, so an interrupted write leaves nothing under the id."""
+    folder = minari_root() / dataset_id
+    staging = make_staging_dir(folder)
+    saved = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staging)
+    try:
+        yield
+        os.replace(staging / dataset_id, folder)
+    finally:
+        if saved is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = saved
+        discard_staging(staging)
 
 
 def _collect_episode(env, episode_id: int, seed: int, max_steps: int, policy, record_info):
@@ -224,6 +256,7 @@ def resolve_source(source: str | Path) -> MinariSource:
     return MinariSource(str(dataset_id), data_path)
 
 
+@writes("out")
 def import_minari(source: str | Path, out: str | Path, shard_bytes: int = DEFAULT_SHARD_BYTES,
                   progress: Progress | None = None) -> Manifest:
     """Write the Minari dataset ``source`` (see `resolve_source`) as the ``offline`` dataset

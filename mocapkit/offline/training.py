@@ -16,6 +16,7 @@ from typing import Any
 
 from mocapkit.errors import InputError, UsageError
 from mocapkit.offline.envs import FAMILIES
+from mocapkit.outputs import writes
 from mocapkit.offline.models import BCTrainConfig, action_errors, build_bc_model, resolve_bc_config
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.shards.dataset import Dataset
@@ -33,6 +34,8 @@ def open_offline(data: str | Path | Dataset) -> Dataset:
     if dataset.kind != "offline":
         raise InputError(dataset.root, f"a {dataset.kind} dataset, not an offline one (make one "
                                        "with mocapkit d4rl import)")
+    if not dataset.clips:
+        raise InputError(dataset.root, "the dataset holds no episodes")
     return dataset
 
 
@@ -57,6 +60,7 @@ def split_steps(config: BCTrainConfig, dataset: Dataset) -> tuple[OfflineSteps, 
             OfflineSteps(dataset, history, future, ranges=split.val))
 
 
+@writes("out")
 def train_bc(config: BCTrainConfig, data: str | Path | Dataset | None, out: str | Path, *,
              resume: bool = False, progress: bool = True,
              ctx: DistContext | None = None) -> dict[str, Any]:
@@ -80,7 +84,7 @@ def train_bc(config: BCTrainConfig, data: str | Path | Dataset | None, out: str 
                      data=str(Path(dataset.root).resolve()))
     ctx = ctx or setup_distributed(config.device)
     run = RunDir(out)
-    prepare_run(run, config, resume, ctx)
+    config = prepare_run(run, config, resume, ctx)
     train, val = split_steps(config, dataset)
     model = build_bc_model(config, dataset)
     batches = dataset_batches(train, config.batch_size, config.seed, ctx.rank, ctx.world_size,

@@ -76,12 +76,12 @@ class LowLevelTrainConfig(TrainConfig):
     min_steps: int = 10  # shortest possible episode (starts leave room for it)
     comic_latent_dim: int = 60  # comic policy: size of the encoder's latent
     eval_envs: int = 64  # humanoids stepped at once by the evaluation from clip starts
-    torch_threads: int = 1  # per process (small-batch acting: scale out with processes); 0: keep
     data: str | None = None  # the motion dataset (absolute path; `--resume` reads it)
     latents: str | None = None  # the latent dataset (absolute path)
     vmpo: VMPOConfig = field(default_factory=VMPOConfig)
 
     kind: typing.ClassVar[str] = "lowlevel"
+    large_work: typing.ClassVar[bool] = False  # small-batch acting: scale out with processes
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -131,7 +131,7 @@ def train_lowlevel(config: LowLevelTrainConfig, clips: Sequence[Clip],
     Returns RUN/metrics.json's figures (rank 0; {} elsewhere)."""
     ctx = ctx or setup_distributed(config.device)
     run = RunDir(out)
-    prepare_run(run, config, resume, ctx)
+    config = prepare_run(run, config, resume, ctx)
     fit = fit_lowlevel(config, clips, latents, run, ctx, provenance=provenance,
                        progress=progress)
     if not ctx.is_main:
@@ -162,8 +162,6 @@ def fit_lowlevel(config: LowLevelTrainConfig, clips: Sequence[Clip],
     (`prepare_run`), without writing metrics.json."""
     if latents is None and config.policy != "comic":
         raise UsageError("the vmpo-latent policy needs reference latents")
-    if config.torch_threads > 0:
-        torch.set_num_threads(config.torch_threads)
     env_config = config.env_config()
     torch.manual_seed(config.seed)
     learner, layout = build_learner(config)

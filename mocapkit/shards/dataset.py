@@ -1,11 +1,16 @@
 """`Dataset`: read a mocapkit dataset (a directory with manifest.json) or a single shard file.
 
 Both formats return identical arrays: HDF5 training arrays and the MCAP raw topic hold the same
-float32 values bit for bit.
+float32 values bit for bit. Each shard's sha256 is checked against the manifest when the
+dataset first opens it (``verify=False``, the CLI's ``--no-verify``, skips the check), so a
+corrupted shard is reported as one line naming it, whichever feature is damaged; a shard that
+cannot be read at all is reported the same way. A dataset directory that a live process is
+still writing is refused (`mocapkit.outputs.check_not_being_written`).
 """
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -14,9 +19,13 @@ import h5py
 from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.errors import InputError
 from mocapkit.fileio import sha256_file
+from mocapkit.outputs import check_not_being_written
 from mocapkit.shards import hdf5_shard
 from mocapkit.shards.manifest import MANIFEST_NAME, ClipEntry, Manifest, ShardEntry
 from mocapkit.shards.stats import FeatureStats
+
+verify_shards = True
+"""Default of `Dataset`'s ``verify`` (the CLI's ``--no-verify`` clears it for a command)."""
 
 
 class Dataset:
@@ -24,22 +33,26 @@ class Dataset:
     ``manifest.json``, or one ``.h5`` / ``.mcap`` shard (then a manifest is derived from the
     shard, without statistics)."""
 
-    def __init__(self, root: Path, manifest: Manifest):
+    def __init__(self, root: Path, manifest: Manifest, verify: bool | None = None):
         self.root = Path(root)
         self.manifest = manifest
+        self.verify = verify_shards if verify is None else verify
         self._h5_files: dict[str, h5py.File] = {}
+        self._verified: set[str] = set()
 
     # -- opening ------------------------------------------------------------------------------
     @staticmethod
-    def open(path: str | Path) -> "Dataset":
+    def open(path: str | Path, verify: bool | None = None) -> "Dataset":
+        """``verify``: check each shard's sha256 on first use (default `verify_shards`)."""
         path = Path(path)
         if path.is_dir() or path.name == MANIFEST_NAME:
             root = path if path.is_dir() else path.parent
+            check_not_being_written(root)
             manifest_path = root / MANIFEST_NAME
             if not manifest_path.is_file():
                 raise InputError(root, f"not a mocapkit dataset (no {MANIFEST_NAME})")
             try:
-                return Dataset(root, Manifest.load(manifest_path))
+                return Dataset(root, Manifest.load(manifest_path), verify)
             except (ValueError, KeyError, TypeError) as err:
                 raise InputError(manifest_path, f"unreadable manifest: {err}") from None
         if not path.exists():
@@ -92,11 +105,11 @@ class Dataset:
             raise InputError(self.root, f"clip {clip_id} has no {fmt} shard")
         names = list(features) if features is not None else [s.name for s in self.features]
         if fmt == "h5":
-            clip = hdf5_shard.read_h5_clip(self._h5(shard), clip_id, names, full_precision)
+            h5 = self._h5(shard)
+            with self._reading(shard):
+                clip = hdf5_shard.read_h5_clip(h5, clip_id, names, full_precision)
         else:
-            from mocapkit.shards.mcap_shard import read_mcap_shard
-
-            (clip,) = read_mcap_shard(self.root / shard, features=names, clip_ids=[clip_id])
+            (clip,) = self._read_mcap(shard, names, [clip_id])
         return _with_metadata(clip, entry)
 
     def iter_clips(self, features: Iterable[str] | None = None, format: str | None = None,
@@ -112,8 +125,6 @@ class Dataset:
             for clip_id in wanted:
                 yield self.read_clip(clip_id, names, format, full_precision)
             return
-        from mocapkit.shards.mcap_shard import read_mcap_shard
-
         by_shard: dict[str, list[str]] = {}
         for entry, mcap in zip(entries, use_mcap):
             if mcap:
@@ -126,19 +137,48 @@ class Dataset:
                 continue
             if entry.id not in pending:
                 shard = entry.mcap_shard
-                for clip in read_mcap_shard(self.root / shard, features=names,
-                                            clip_ids=by_shard.pop(shard)):
+                for clip in self._read_mcap(shard, names, by_shard.pop(shard)):
                     pending[clip.clip_id] = clip
             yield _with_metadata(pending.pop(entry.id), entry)
 
     def _h5(self, shard: str) -> h5py.File:
         if shard not in self._h5_files:
-            path = self.root / shard
-            try:
-                self._h5_files[shard] = h5py.File(path, "r")
-            except OSError as err:
-                raise InputError(path, f"cannot open HDF5 shard: {err}") from None
+            self.check_shard(shard)
+            with self._reading(shard):
+                self._h5_files[shard] = h5py.File(self.root / shard, "r")
         return self._h5_files[shard]
+
+    def _read_mcap(self, shard: str, features: list[str], clip_ids: list[str]) -> list[Clip]:
+        from mocapkit.shards.mcap_shard import read_mcap_shard
+
+        self.check_shard(shard)
+        with self._reading(shard):
+            return list(read_mcap_shard(self.root / shard, features=features, clip_ids=clip_ids))
+
+    def check_shard(self, shard: str) -> None:
+        """The first time a shard is used: its sha256 against the manifest (when verifying)."""
+        if not self.verify or shard in self._verified:
+            return
+        path = self.root / shard
+        entry = next((s for s in self.manifest.shards if s.path == shard), None)
+        if not path.is_file():
+            raise InputError(path, f"shard missing; run `mocapkit validate {self.root}`")
+        if entry is not None and sha256_file(path) != entry.sha256:
+            raise InputError(path, "sha256 differs from the manifest (corrupted or rewritten); "
+                                   f"run `mocapkit validate {self.root}`")
+        self._verified.add(shard)
+
+    @contextlib.contextmanager
+    def _reading(self, shard: str) -> Iterator[None]:
+        """Reading failures of a shard (a damaged file) as one `InputError` naming it."""
+        try:
+            yield
+        except InputError:
+            raise
+        except Exception as err:  # h5py, mcap and protobuf raise many types on damaged bytes
+            raise InputError(self.root / shard, f"unreadable shard ({type(err).__name__}: "
+                                                f"{err}); run `mocapkit validate {self.root}`"
+                             ) from None
 
     def close(self) -> None:
         for handle in self._h5_files.values():
@@ -152,10 +192,12 @@ class Dataset:
         self.close()
 
     def __getstate__(self):  # picklable for DataLoader workers: file handles reopen lazily
-        return {"root": self.root, "manifest": self.manifest}
+        return {"root": self.root, "manifest": self.manifest, "verify": self.verify,
+                "verified": set(self._verified)}
 
     def __setstate__(self, state):
-        self.__init__(state["root"], state["manifest"])
+        self.__init__(state["root"], state["manifest"], state.get("verify"))
+        self._verified = set(state.get("verified", ()))
 
 
 def _with_metadata(clip: Clip, entry: ClipEntry) -> Clip:

@@ -9,17 +9,17 @@ lists and adds the statistics.
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 from typing import Sequence
 
 from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import is_occupied
+from mocapkit.interrupts import raise_if_pending
+from mocapkit.outputs import discard_staging, install_staged_dir, make_staging_dir, writes
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import Manifest, ShardEntry
-from mocapkit.shards.writer import (DEFAULT_SHARD_BYTES, FORMATS, DatasetWriter,
-                                    make_staging_dir, write_links)
+from mocapkit.shards.writer import DEFAULT_SHARD_BYTES, FORMATS, DatasetWriter, write_links
 
 
 def check_new_output(out: Path) -> None:
@@ -29,6 +29,7 @@ def check_new_output(out: Path) -> None:
         raise UsageError(f"--out {out} already exists; choose a new directory")
 
 
+@writes("out")
 def export_dataset(path: str | Path, fmt: str, out: str | Path,
                    shard_bytes: int = DEFAULT_SHARD_BYTES) -> Manifest:
     """Rewrite the dataset at ``path`` with ``fmt`` shards (``h5`` | ``mcap``) into ``out``."""
@@ -49,6 +50,7 @@ def export_dataset(path: str | Path, fmt: str, out: str | Path,
     return Manifest.load(out)
 
 
+@writes("out")
 def merge_datasets(paths: Sequence[str | Path], out: str | Path) -> Manifest:
     """Combine datasets of the same kind and features (e.g. ``convert --partition`` slices)."""
     if not paths:
@@ -78,6 +80,8 @@ def merge_datasets(paths: Sequence[str | Path], out: str | Path) -> Manifest:
         for dataset in datasets:
             renamed = {}
             for shard in dataset.manifest.shards:
+                raise_if_pending()
+                dataset.check_shard(shard.path)
                 new_name = f"shard-{counters[shard.format]:05d}.{shard.format}"
                 counters[shard.format] += 1
                 shutil.copyfile(dataset.root / shard.path, staging / new_name)
@@ -95,11 +99,9 @@ def merge_datasets(paths: Sequence[str | Path], out: str | Path) -> Manifest:
         if any(entry.h5_shard for entry in merged.clips):
             write_links(staging, merged.clips)
         merged.save(staging)
-        if out.exists():
-            out.rmdir()
-        os.replace(staging, out)
+        install_staged_dir(staging, out)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        discard_staging(staging)
         raise
     finally:
         for dataset in datasets:

@@ -1,10 +1,12 @@
 """`validate`: check a dataset against its manifest, first bad item first.
 
-Checks, in order: the manifest parses; every shard exists with the recorded size and sha256; each
-shard's header (kind, features) matches the manifest; every clip is present in its shards with
-the recorded frame count, dt and per-feature shape/dtype; no NaN/Inf; dt is consistent (motion:
-a whole multiple of the physics step); motion HDF5 shards load with dm_control's
-`HDF5TrajectoryLoader` (its keys, and one trajectory per shard).
+Checks, in order: the manifest parses and lists at least one clip; every shard exists with the
+recorded size and sha256; each shard's header (kind, features) matches the manifest; every clip
+is present in its shards with the recorded frame count, dt and per-feature shape/dtype; no
+NaN/Inf; dt is consistent (motion: a whole multiple of the physics step); motion HDF5 shards load
+with dm_control's `HDF5TrajectoryLoader` (its keys, and one trajectory per shard); ``dataset.h5``
+(what dm_control opens) opens, lists exactly the manifest's clips of HDF5 shards, and each of its
+external links resolves to its clip.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from mocapkit.fileio import sha256_file
 from mocapkit.kinematics import v2020
 from mocapkit.shards import hdf5_shard
 from mocapkit.shards.dataset import Dataset
+from mocapkit.shards.writer import DATASET_LINKS_NAME
 
 
 @dataclass
@@ -48,6 +51,8 @@ def validate(path: str | Path, stop_at_first: bool = False) -> ValidationReport:
         return stop_at_first
 
     manifest = dataset.manifest
+    if not manifest.clips and problem(f"{dataset.root}: the dataset holds no clips"):
+        return report
     for shard in manifest.shards:
         shard_path = dataset.root / shard.path
         if not shard_path.is_file():
@@ -78,7 +83,37 @@ def validate(path: str | Path, stop_at_first: bool = False) -> ValidationReport:
                 return report
         report.checked["clips"] += 1
         report.checked["frames"] += entry.frames
+    if dataset.manifest_sha256 is not None and any(e.h5_shard for e in manifest.clips):
+        for message in _check_links(dataset):
+            if problem(message):
+                return report
     return report
+
+
+def _check_links(dataset: Dataset) -> list[str]:
+    """``dataset.h5`` opens, holds exactly the clips with an HDF5 shard, and every external
+    link resolves to its clip's group."""
+    path = dataset.root / DATASET_LINKS_NAME
+    if not path.is_file():
+        return [f"{path}: missing (dm_control opens this file)"]
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as err:
+        return [f"{path}: cannot open HDF5: {err}"]
+    with h5:
+        expected = {e.id for e in dataset.manifest.clips if e.h5_shard}
+        listed = set(h5.keys())
+        if listed != expected:
+            extra, missing = sorted(listed - expected), sorted(expected - listed)
+            return [f"{path}: links {len(listed)} clips, the manifest {len(expected)} (missing "
+                    f"{missing[:3]}, extra {extra[:3]})"]
+        for clip_id in sorted(listed):
+            try:
+                group = h5[clip_id]
+                group.attrs["num_steps"]
+            except (KeyError, OSError) as err:
+                return [f"{path}: the link of clip {clip_id} does not resolve: {err}"]
+    return []
 
 
 def _check_arrays(where: str, entry, arrays: dict, specs) -> list[str]:

@@ -2,16 +2,17 @@
 
 Clips are buffered until a shard reaches its size target (uncompressed training bytes; a clip is
 never split), then written in every requested format (``h5``, ``mcap``) as ``shard-NNNNN.h5`` /
-``shard-NNNNN.mcap``. Everything is built in a temporary sibling directory; `close` writes
-``dataset.h5`` (HDF5 external links to every clip, one path for dm_control), the manifest last,
-and only then swaps the directory into place. An exception leaves the destination untouched.
+``shard-NNNNN.mcap``. Everything is built in a hidden staging directory beside the destination
+(`mocapkit.outputs.make_staging_dir`); `close` writes ``dataset.h5`` (HDF5 external links to
+every clip, one path for dm_control), the manifest last, and only then swaps the directory into
+place (`mocapkit.outputs.install_staged_dir`: the old dataset is renamed aside, never lost). An
+exception leaves the destination untouched. The writer holds the destination's output lock
+from creation to `close` / `abort`.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
+import contextlib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -21,6 +22,8 @@ import numpy as np
 
 from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.fileio import sha256_file
+from mocapkit.interrupts import raise_if_pending
+from mocapkit.outputs import discard_staging, install_staged_dir, make_staging_dir, output_lock
 from mocapkit.shards.hdf5_shard import open_h5_for_writing, write_h5_shard
 from mocapkit.shards.manifest import KINDS, MANIFEST_NAME, ClipEntry, Manifest, ShardEntry
 from mocapkit.shards.stats import FeatureStats
@@ -62,6 +65,8 @@ class DatasetWriter:
         self.formats = tuple(f for f in FORMATS if f in formats)
         self.shard_bytes = int(shard_bytes)
         self.root.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = contextlib.ExitStack()
+        self._lock.enter_context(output_lock(self.root))
         self._staging = make_staging_dir(self.root)
         self._manifest = Manifest(kind=kind, features=self.features, config=config or {},
                                   provenance=provenance or {})
@@ -74,6 +79,7 @@ class DatasetWriter:
     # -- adding clips -------------------------------------------------------------------------
     def add(self, clip: Clip, cache_key: str | None = None) -> None:
         """Queue a clip (arrays keyed by feature name; float64 for motion)."""
+        raise_if_pending()
         if clip.clip_id in self._seen:
             raise ValueError(f"duplicate clip id {clip.clip_id!r}")
         missing = [spec.name for spec in self.features if spec.name not in clip.arrays]
@@ -94,6 +100,7 @@ class DatasetWriter:
         stored = [self._stored_arrays(clip) for clip in clips]
         names: dict[str, str] = {}
         for fmt in self.formats:
+            raise_if_pending()
             name = f"shard-{index:05d}.{fmt}"
             path = self._staging / name
             if fmt == "h5":
@@ -134,26 +141,19 @@ class DatasetWriter:
             if "h5" in self.formats:
                 write_links(self._staging, self._manifest.clips)
             self._manifest.save(self._staging)
-            self._swap_into_place()
+            install_staged_dir(self._staging, self.root)
         except BaseException:
             self.abort()
             raise
         self._closed = True
+        self._lock.close()
         return self._manifest
-
-    def _swap_into_place(self) -> None:
-        old = None
-        if self.root.exists():
-            old = self.root.with_name(f".{self.root.name}.old-{os.getpid()}")
-            os.replace(self.root, old)
-        os.replace(self._staging, self.root)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
 
     def abort(self) -> None:
         """Discard everything written so far; the destination is left as it was."""
         self._closed = True
-        shutil.rmtree(self._staging, ignore_errors=True)
+        discard_staging(self._staging)
+        self._lock.close()
 
     def __enter__(self) -> "DatasetWriter":
         return self
@@ -163,16 +163,6 @@ class DatasetWriter:
             self.close()
         else:
             self.abort()
-
-
-def make_staging_dir(root: Path) -> Path:
-    """A hidden sibling directory of ``root`` to build a dataset in, with the permissions a
-    plain ``mkdir`` would give (mkdtemp's are owner-only)."""
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".tmp", dir=root.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    staging.chmod(0o777 & ~umask)
-    return staging
 
 
 def write_links(root: Path, clips: Sequence[ClipEntry]) -> None:

@@ -36,8 +36,12 @@ class TrainConfig:
     log_every: int = 10  # steps between log.csv rows
     eval_every: int = 0  # steps between validation passes (0: only at the end)
     num_workers: int = 0  # DataLoader worker processes for dataset batches
+    threads: int = 0  # torch threads per process; 0: the thread rule (`mocapkit.threads`)
+    threads_chosen: int | None = None  # what the thread rule chose when the run (re)started
 
     kind: typing.ClassVar[str] = "train"
+    large_work: typing.ClassVar[bool] = True
+    """Whether a step is large enough to use several threads (the thread rule)."""
 
     @property
     def samples_per_step(self) -> int:
@@ -88,9 +92,14 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return data
 
 
+RENAMED_SETTINGS = {"torch_threads": "threads"}
+"""Settings renamed since runs were first written (old name -> new), so old config.json files
+still load."""
+
+
 def config_from_dict(data: dict[str, Any], cls: type | None = None) -> Any:
     """Rebuild a config dataclass (``cls`` or the one named by ``data["kind"]``)."""
-    data = dict(data)
+    data = {RENAMED_SETTINGS.get(key, key): value for key, value in data.items()}
     kind = data.pop("kind", None)
     if cls is None:
         if kind not in CONFIG_KINDS:

@@ -19,6 +19,7 @@ spent getting the batch and in the update.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -28,7 +29,10 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
+from mocapkit import threads
 from mocapkit.errors import MocapkitError
+from mocapkit.interrupts import raise_if_pending
+from mocapkit.progress import Progress
 from mocapkit.train import provenance as prov
 from mocapkit.train.config import TrainConfig, config_to_dict
 from mocapkit.train.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier
@@ -73,13 +77,19 @@ class LoopResult:
         return {"steps": self.step, **{f"final_train_{k}": v for k, v in self.terms.items()}}
 
 
-def prepare_run(run: RunDir, config: TrainConfig, resume: bool, ctx: DistContext) -> None:
-    """Every rank checks the directory; then rank 0 writes config.json."""
+def prepare_run(run: RunDir, config: TrainConfig, resume: bool, ctx: DistContext
+                ) -> TrainConfig:
+    """Every rank checks the directory and applies the thread rule (`mocapkit.threads`); then
+    rank 0 writes config.json (with ``threads_chosen``). Returns the config as written."""
     run.check_new_or_resumable(config, resume)
+    choice = threads.choose_threads(config.threads, type(config).large_work)
+    threads.apply(choice)
+    config = dataclasses.replace(config, threads_chosen=choice.threads)
     barrier(ctx)
     if ctx.is_main:
         run.write_config(config)
     barrier(ctx)
+    return config
 
 
 def train_loop(model: nn.Module, batches: BatchSource, config: TrainConfig, run: RunDir,
@@ -126,9 +136,11 @@ def train_loop(model: nn.Module, batches: BatchSource, config: TrainConfig, run:
             saved["rank_states"] = rank_states
         return run.save_checkpoint(saved, final=final, keep=config.keep_checkpoints)
 
+    governor = threads.ThreadGovernor(threads.ThreadChoice(
+        torch.get_num_threads(), "--threads" if config.threads else "auto"))
     log = CsvLog(run.log_path, resume_step=start) if ctx.is_main else None
     board = tensorboard_writer(run) if ctx.is_main else None
-    bar = _ProgressBar(config.steps, start, enabled=progress and ctx.is_main)
+    bar = Progress("train", config.steps, start, enabled=progress and ctx.is_main)
     sums: dict[str, torch.Tensor] = {}
     count, last_terms, tick = 0, {}, time.perf_counter()
     batch_seconds = update_seconds = 0.0
@@ -136,6 +148,8 @@ def train_loop(model: nn.Module, batches: BatchSource, config: TrainConfig, run:
     model.train()
     stream = batches(start, config.steps)
     for step in range(start, config.steps):
+        raise_if_pending()
+        governor.tick()
         fetch = time.perf_counter()
         batch = next(stream)
         update = time.perf_counter()
@@ -155,7 +169,7 @@ def train_loop(model: nn.Module, batches: BatchSource, config: TrainConfig, run:
             sums[name] = sums.get(name, 0.0) + value.detach()
         count += 1
         done = step + 1
-        bar.update(done, terms["loss"].detach())
+        bar.update(done, loss=terms["loss"].detach())
         evaluate = validate is not None and (
             done == config.steps or (config.eval_every and done % config.eval_every == 0))
         if evaluate or done % config.log_every == 0 or done == config.steps:
@@ -170,7 +184,8 @@ def train_loop(model: nn.Module, batches: BatchSource, config: TrainConfig, run:
                 raise MocapkitError(
                     f"training diverged: loss {last_terms['loss']} by step {done} (last "
                     f"checkpoint {run.latest_checkpoint()}); train again with a lower --lr")
-            row = {"step": done, "lr": lr, "steps_per_s": count / elapsed,
+            row = {"step": done, "lr": lr, "threads": governor.threads,
+                   "steps_per_s": count / elapsed,
                    "samples_per_s": count * samples_per_step * ctx.world_size / elapsed,
                    **figures}
             if evaluate and ctx.is_main:
@@ -203,46 +218,3 @@ def _evaluate(validate: Callable[[nn.Module], dict[str, float]], model: nn.Modul
             return validate(model)
     finally:
         model.train()
-
-
-class _ProgressBar:
-    """A rich progress bar with the loss and it/s (no-op when disabled)."""
-
-    def __init__(self, total: int, start: int, enabled: bool):
-        self.progress = None
-        if not enabled or start >= total:
-            return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-        from rich.progress import TimeElapsedColumn, TimeRemainingColumn
-
-        self.progress = Progress(
-            TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("loss {task.fields[loss]:.4f}"), TextColumn("{task.fields[rate]:.2f} it/s"),
-            TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
-        self.task = self.progress.add_task("train", total=total, completed=start, loss=float("nan"),
-                                           rate=0.0)
-        self.progress.start()
-        self.first = self.last = (time.perf_counter(), start)
-        self.loss: torch.Tensor | None = None
-
-    def update(self, done: int, loss: torch.Tensor) -> None:
-        if self.progress is None:
-            return
-        self.loss = loss  # converted (a device sync) only when shown
-        now = time.perf_counter()
-        last_time, last_done = self.last
-        if now - last_time >= 0.5:
-            self.progress.update(self.task, completed=done, loss=float(loss),
-                                 rate=(done - last_done) / (now - last_time))
-            self.last = (now, done)
-
-    def close(self) -> None:
-        """Final figures (whole-run rate, last loss), also for runs shorter than a refresh."""
-        if self.progress is None:
-            return
-        total = self.progress.tasks[0].total
-        first_time, first_done = self.first
-        elapsed = max(time.perf_counter() - first_time, 1e-9)
-        self.progress.update(self.task, completed=total, rate=(total - first_done) / elapsed,
-                             loss=float(self.loss) if self.loss is not None else float("nan"))
-        self.progress.stop()

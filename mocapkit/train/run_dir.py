@@ -26,13 +26,14 @@ import torch
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, is_occupied, read_json, write_json_atomic
+from mocapkit.outputs import check_not_being_written
 from mocapkit.train.config import config_from_dict, config_to_dict
 
 FINAL = "final.pt"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
 RESUMABLE_CHANGES = frozenset({"steps", "checkpoint_every", "log_every", "eval_every",
                                "keep_checkpoints", "num_workers", "device", "data", "latents",
-                               "torch_threads", "eval_envs"})
+                               "threads", "threads_chosen", "torch_threads", "eval_envs"})
 """Settings a resumed run may change without changing its results (input paths included: a
 moved dataset is still checked by its manifest hash, the checkpoint's provenance)."""
 
@@ -89,7 +90,9 @@ class RunDir:
         return self.checkpoints / FINAL
 
     def finished_checkpoint(self) -> Path:
-        """``final.pt`` of a finished run; UsageError when training has not finished."""
+        """``final.pt`` of a finished run; UsageError when training has not finished or the run
+        is being trained right now (`OutputLocked`)."""
+        check_not_being_written(self.path)
         if not self.final_checkpoint.exists():
             raise UsageError(f"{self.path}: no checkpoints/final.pt (training not finished; "
                              "continue it with --resume)")

@@ -62,6 +62,8 @@ def split_frames(clips: Sequence[tuple[str, int]], spec: str | None = None,
     lengths = dict(clips)
     if len(lengths) != len(clips):
         raise UsageError("duplicate clip ids")
+    if sum(lengths.values()) == 0:
+        raise UsageError("the dataset holds no clips (or only empty ones): nothing to train on")
     val: dict[str, list[tuple[int, int]]] = {}
     if spec:
         for clip_id, start, stop in parse_val_clips(spec):
@@ -94,7 +96,10 @@ def split_frames(clips: Sequence[tuple[str, int]], spec: str | None = None,
         if rest:
             split.train[clip_id] = rest
     if not split.train:
-        raise UsageError("--val-clips leaves no frames to train on")
+        if spec:
+            raise UsageError(f"--val-clips {spec} leaves no frames to train on")
+        raise UsageError(f"the dataset's {sum(lengths.values())} frames are too few to split "
+                         "off validation frames and still train: give --val-clips")
     return split
 
 

@@ -96,7 +96,7 @@ def _fit_on_windows(build_model: Callable[[], nn.Module], config: VAETrainConfig
     and train it on shuffled batches of ``train_windows`` (this rank's share)."""
     ctx = ctx or setup_distributed(config.device)
     run = RunDir(out)
-    prepare_run(run, config, resume, ctx)
+    config = prepare_run(run, config, resume, ctx)
     torch.manual_seed(config.seed)
     model = build_model()
     batches = dataset_batches(train_windows, config.batch_size, config.seed, ctx.rank,

@@ -1,0 +1,103 @@
+"""Ctrl-C and SIGTERM that stop a command within 2 s, whatever it is doing.
+
+`install()` (the CLI entry point calls it) turns SIGINT and SIGTERM into `Interrupted`, raised
+in the main thread at the next bytecode; context managers unwind (staging folders deleted, locks
+released) and the CLI exits 130 / 143. An exception raised where Python only reports it
+("Exception ignored in ...": a ``__del__``, a callback in C) would be lost, so the signal is
+also remembered: long loops call `raise_if_pending` and raise it again, and a watchdog thread,
+woken by the signal through a wakeup fd even while the main thread runs C code, ends the process
+after `GRACE_SECONDS` (deleting this process's staging folders and releasing its locks first:
+`outputs.cleanup_for_exit`). Forked children (worker pools) leave signals to their parent.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import sys
+import threading
+
+from mocapkit import outputs
+
+GRACE_SECONDS = 1.5
+"""Seconds between a signal and a forced exit when the command has not stopped by itself."""
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(KeyboardInterrupt):
+    """The command was interrupted by ``signum``; the process exits with 128 + signum."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+_pending: int | None = None
+_wakeup: socket.socket | None = None
+
+
+def _handler(signum: int, frame) -> None:
+    global _pending
+    _pending = signum
+    raise Interrupted(signum)
+
+
+def raise_if_pending() -> None:
+    """Raise `Interrupted` again if a signal arrived (its first raise may have been lost)."""
+    if _pending is not None:
+        raise Interrupted(_pending)
+
+
+def pending() -> int | None:
+    """The signal received, if any."""
+    return _pending
+
+
+def _watchdog(reader: socket.socket) -> None:
+    while True:  # the C-level handler writes the number of every signal Python handles
+        data = reader.recv(1)
+        if not data:
+            return
+        signum = data[0]
+        if signum in SIGNALS:
+            break
+    threading.Event().wait(GRACE_SECONDS)
+    outputs.cleanup_for_exit()
+    print(f"interrupted ({signal.Signals(signum).name})", file=sys.stderr, flush=True)
+    os._exit(128 + signum)
+
+
+def install() -> None:
+    """Handle SIGINT and SIGTERM as described in the module docstring (main thread only;
+    idempotent)."""
+    global _wakeup
+    if _wakeup is not None or threading.current_thread() is not threading.main_thread():
+        return
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+    signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+    _wakeup = writer
+    threading.Thread(target=_watchdog, args=(reader,), name="mocapkit-interrupt-watchdog",
+                     daemon=True).start()
+    for signum in SIGNALS:
+        signal.signal(signum, _handler)
+
+
+def _reset_in_child() -> None:
+    """After fork: the parent handles signals and ends its workers (SIGINT ignored, SIGTERM
+    default, no wakeup fd)."""
+    global _wakeup, _pending
+    if _wakeup is None:
+        return
+    signal.set_wakeup_fd(-1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _wakeup, _pending = None, None
+
+
+os.register_at_fork(after_in_child=_reset_in_child)
