@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import typer
 
 from mocapkit import __version__
@@ -60,7 +62,16 @@ def main() -> None:
 
     threads.configure_openmp()  # before anything imports torch
     interrupts.install()
-    app()
+    try:
+        app()
+        code = 0
+    except SystemExit as exit:
+        if exit.code is None or isinstance(exit.code, int):
+            code = exit.code or 0
+        else:
+            print(exit.code, file=sys.stderr)
+            code = 1
+    interrupts.exit_process(code)
 
 
 if __name__ == "__main__":

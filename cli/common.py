@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from mocapkit.errors import MocapkitError, UsageError
+from mocapkit.interrupts import Interrupted, pending, raise_if_pending
 
 EXIT_OK = 0
 EXIT_REJECTED = 1  # the work ran, but some inputs were rejected or a check failed
@@ -64,21 +65,23 @@ def command(*, writes: bool = False, reads: bool = False) -> Callable[[F], F]:
             saved = outputs.wait_for_locks, dataset.verify_shards, debug
             outputs.wait_for_locks, dataset.verify_shards, debug = wait, not no_verify, debug_flag
             try:
-                return func(*args, **kwargs)
+                result = func(*args, **kwargs)
+                raise_if_pending()  # the work finished, but the user asked it to stop
+                return result
             except (typer.Exit, typer.Abort, typer.TyperException):
+                if pending() is not None:
+                    raise _interrupted(128 + pending()) from None
                 raise
-            except UsageError as err:
-                raise fail(str(err), EXIT_USAGE) from None
-            except MocapkitError as err:
-                raise fail(str(err), EXIT_REJECTED) from None
             except KeyboardInterrupt as err:
-                from mocapkit.interrupts import Interrupted
-
-                code = err.exit_code if isinstance(err, Interrupted) else 130
-                err_console.print(f"interrupted ({signal.Signals(code - 128).name}); outputs "
-                                  "left as they were", highlight=False)
-                raise typer.Exit(code) from None
+                raise _interrupted(err.exit_code if isinstance(err, Interrupted) else 130
+                                   ) from None
             except Exception as err:
+                if pending() is not None:  # a library wrapped our Interrupted (mujoco does)
+                    raise _interrupted(128 + pending()) from None
+                if isinstance(err, UsageError):
+                    raise fail(str(err), EXIT_USAGE) from None
+                if isinstance(err, MocapkitError):
+                    raise fail(str(err), EXIT_REJECTED) from None
                 if debug_flag:
                     err_console.print(traceback.format_exc(), highlight=False, markup=False)
                 raise fail(bug_message(err), EXIT_REJECTED) from None
@@ -94,6 +97,12 @@ def command(*, writes: bool = False, reads: bool = False) -> Callable[[F], F]:
         return wrapper  # type: ignore[return-value]
 
     return decorate
+
+
+def _interrupted(code: int) -> typer.Exit:
+    err_console.print(f"interrupted ({signal.Signals(code - 128).name}); outputs left as they "
+                      "were", highlight=False)
+    return typer.Exit(code)
 
 
 def bug_message(err: BaseException) -> str:

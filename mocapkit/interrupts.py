@@ -2,12 +2,15 @@
 
 `install()` (the CLI entry point calls it) turns SIGINT and SIGTERM into `Interrupted`, raised
 in the main thread at the next bytecode; context managers unwind (staging folders deleted, locks
-released) and the CLI exits 130 / 143. An exception raised where Python only reports it
-("Exception ignored in ...": a ``__del__``, a callback in C) would be lost, so the signal is
-also remembered: long loops call `raise_if_pending` and raise it again, and a watchdog thread,
-woken by the signal through a wakeup fd even while the main thread runs C code, ends the process
-after `GRACE_SECONDS` (deleting this process's staging folders and releasing its locks first:
-`outputs.cleanup_for_exit`). Forked children (worker pools) leave signals to their parent.
+released) and the CLI exits 130 / 143. An exception raised where Python can only report it (a
+``__del__`` or weakref callback: "Exception ignored in ...", which `install` silences for
+`Interrupted`) or that a library wraps in its own exception (mujoco) would be lost, so the
+signal is also remembered: long loops and the last step before an output is swapped in call
+`raise_if_pending`, the CLI checks `pending` when a command ends, and a watchdog thread, woken
+by the signal through a wakeup fd even while the main thread runs C code, ends the process after
+`GRACE_SECONDS` (deleting this process's staging folders and releasing its locks first:
+`outputs.cleanup_for_exit`). `exit_process` keeps late signals from killing the process in the
+interpreter's teardown. Forked children (worker pools) leave signals to their parent.
 """
 
 from __future__ import annotations
@@ -86,6 +89,34 @@ def install() -> None:
                      daemon=True).start()
     for signum in SIGNALS:
         signal.signal(signum, _handler)
+    default_hook = sys.unraisablehook
+
+    def unraisable(report) -> None:
+        if not isinstance(report.exc_value, Interrupted):  # remembered in `_pending` anyway
+            default_hook(report)
+
+    sys.unraisablehook = unraisable
+
+
+def exit_process(code: int) -> None:
+    """End the process with ``code``, or 128 + signum if a signal arrived: signals are only
+    recorded from here on, exit handlers run, then the interpreter's teardown is skipped (it
+    restores the default handlers, under which a late signal would kill the process)."""
+    import atexit
+
+    def record(signum: int, frame) -> None:
+        global _pending
+        _pending = signum
+
+    for signum in SIGNALS:
+        signal.signal(signum, record)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(128 + _pending if _pending is not None else code)
 
 
 def _reset_in_child() -> None:

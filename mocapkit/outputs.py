@@ -153,13 +153,15 @@ def output_lock(output: str | Path, wait: bool | None = None) -> Iterator[Path]:
         try:
             yield lock_path(output)
         finally:
-            fd, depth = _held_locks[key]
-            _held_locks[key] = (fd, depth - 1)
+            if key in _held_locks:  # (the outermost holder may have released it already)
+                fd, depth = _held_locks[key]
+                _held_locks[key] = (fd, depth - 1)
         return
     fd = _acquire(output, wait_for_locks if wait is None else wait)
     _held_locks[key] = (fd, 1)
     try:
         recover_output(output)
+        pause_for_tests("locked")
         yield lock_path(output)
     finally:
         _held_locks.pop(key, None)
@@ -284,7 +286,7 @@ def discard_staging(staging: Path) -> None:
     _staging.discard(staging)
 
 
-def _pause_for_tests(point: str) -> None:
+def pause_for_tests(point: str) -> None:
     """Tests kill a process at a chosen point: with MOCAPKIT_TEST_PAUSE=point, write the file
     MOCAPKIT_TEST_PAUSE_FILE and sleep until killed."""
     if os.environ.get("MOCAPKIT_TEST_PAUSE") == point:
@@ -295,6 +297,9 @@ def _pause_for_tests(point: str) -> None:
 def install_staged_dir(staging: Path, output: str | Path) -> None:
     """Move a complete staging folder to ``output``: the old output is renamed aside first
     (``.<name>.old-<pid>``, with an owner file), deleted only once the new one is in place."""
+    from mocapkit.interrupts import raise_if_pending
+
+    raise_if_pending()  # an interrupt that was swallowed must not let a replacement through
     output = Path(output)
     (staging / OWNER_FILE).unlink(missing_ok=True)
     old = None
@@ -303,7 +308,7 @@ def install_staged_dir(staging: Path, output: str | Path) -> None:
         if old.exists():
             shutil.rmtree(old)
         os.replace(output, old)
-        _pause_for_tests("between-renames")
+        pause_for_tests("between-renames")
         if old.is_dir():
             _write_owner(old)
     os.replace(staging, output)

@@ -338,6 +338,7 @@ def _convert_task(args: tuple[SourceFile, ConvertConfig]) -> tuple[list[Clip], R
     except MocapkitError as err:
         return [], input_rejection(source, err)
     except Exception as err:  # a bug must not abort the other files either; it is told apart
+        raise_if_pending()  # a library (mujoco) wrapped an interrupt in its own exception
         return [], Rejection(source.relative, f"internal error (a bug in mocapkit; please "
                              f"report it): {type(err).__name__}: {err}", bug=True,
                              traceback=traceback.format_exc())

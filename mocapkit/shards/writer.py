@@ -23,7 +23,9 @@ import numpy as np
 from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.fileio import sha256_file
 from mocapkit.interrupts import raise_if_pending
-from mocapkit.outputs import discard_staging, install_staged_dir, make_staging_dir, output_lock
+from mocapkit.outputs import (
+    discard_staging, install_staged_dir, make_staging_dir, output_lock, pause_for_tests,
+)
 from mocapkit.shards.hdf5_shard import open_h5_for_writing, write_h5_shard
 from mocapkit.shards.manifest import KINDS, MANIFEST_NAME, ClipEntry, Manifest, ShardEntry
 from mocapkit.shards.stats import FeatureStats
@@ -67,7 +69,11 @@ class DatasetWriter:
         self.root.parent.mkdir(parents=True, exist_ok=True)
         self._lock = contextlib.ExitStack()
         self._lock.enter_context(output_lock(self.root))
-        self._staging = make_staging_dir(self.root)
+        try:
+            self._staging = make_staging_dir(self.root)
+        except BaseException:
+            self._lock.close()
+            raise
         self._manifest = Manifest(kind=kind, features=self.features, config=config or {},
                                   provenance=provenance or {})
         self._manifest.statistics = {spec.name: FeatureStats.empty(spec) for spec in features}
@@ -112,6 +118,7 @@ class DatasetWriter:
                                  self.features, kind=self.kind,
                                  metadata={"shard_index": str(index)})
             names[fmt] = name
+            pause_for_tests("shard-written")
             self._manifest.shards.append(ShardEntry(
                 path=name, format=fmt, bytes=path.stat().st_size, sha256=sha256_file(path),
                 clip_ids=[clip.clip_id for clip in clips],

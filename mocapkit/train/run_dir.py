@@ -26,7 +26,7 @@ import torch
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, is_occupied, read_json, write_json_atomic
-from mocapkit.outputs import check_not_being_written
+from mocapkit.outputs import check_not_being_written, pause_for_tests
 from mocapkit.train.config import config_from_dict, config_to_dict
 
 FINAL = "final.pt"
@@ -114,6 +114,7 @@ class RunDir:
         torch.save(state, buffer)
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
+            pause_for_tests("checkpoint")
         for old in self.step_checkpoints()[:-keep] if keep > 0 else self.step_checkpoints():
             old.unlink()
         return path
