@@ -22,7 +22,7 @@ from pathlib import Path
 
 from timing import best_time
 
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.pipelines.convert import ConvertConfig, SourceFile, convert_file
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.cmu import bundled_clip
@@ -95,7 +95,7 @@ def main() -> None:
         figures["amass_frames_per_s"], amass_frames = frames_per_second(ours_amass, args.repeats)
 
         def write() -> int:
-            with DatasetWriter(Path(tmp) / "out", "motion", MOTION_FEATURES) as writer:
+            with DatasetWriter(Path(tmp) / "out", "motion", MOTION_ARRAYS) as writer:
                 for clip in clips + amass_clips:
                     writer.add(clip)
             return sum(c.num_frames for c in clips + amass_clips)

@@ -19,7 +19,7 @@ import numpy as np
 from timing import best_rate
 
 from mocapkit.data.windows import MotionWindows
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DatasetWriter
@@ -45,7 +45,7 @@ def main() -> None:
         roots = {fmt: Path(tmp) / fmt for fmt in ("h5", "mcap")}
 
         def write(fmt: str) -> None:
-            with DatasetWriter(roots[fmt], "motion", MOTION_FEATURES, formats=(fmt,)) as writer:
+            with DatasetWriter(roots[fmt], "motion", MOTION_ARRAYS, formats=(fmt,)) as writer:
                 for clip in clips:
                     writer.add(clip)
 
@@ -86,7 +86,7 @@ def main() -> None:
         print(json.dumps({k: round(v, 3) for k, v in figures.items()}))
         return
     print(f"{frames:,} frames of synthetic motion, {len(clips)} clips, "
-          f"{len(MOTION_FEATURES)} features; windows {WINDOW} x batch {BATCH} of "
+          f"{len(MOTION_ARRAYS)} features; windows {WINDOW} x batch {BATCH} of "
           f"{'+'.join(WINDOW_FEATURES)}")
     print(f"{'measurement':34s} {'value':>12s}  target")
     rows = [("h5 write frames/s", "h5_write_frames_per_s", ""),

@@ -33,14 +33,14 @@ from mocapkit.train.throughput import measure
 def window_fetch_rate(batch_size: int = 128, window: int = 256, batches: int = 10) -> float:
     """Windows/s gathered by `dataset_batches` over a 3-clip synthetic dataset (in RAM)."""
     from mocapkit.data.windows import MotionWindows
-    from mocapkit.kinematics.features import MOTION_FEATURES
+    from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
     from mocapkit.shards.writer import DatasetWriter
     from mocapkit.sources.synthetic import synthetic_clip
     from mocapkit.train.sampling import dataset_batches
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
-        with DatasetWriter(root, "motion", MOTION_FEATURES, formats=("h5",)) as writer:
+        with DatasetWriter(root, "motion", MOTION_ARRAYS, formats=("h5",)) as writer:
             for i in range(3):
                 writer.add(synthetic_clip(f"SYN_{i}", 600, seed=i))
         windows = MotionWindows(root, ["vae_features"], window)

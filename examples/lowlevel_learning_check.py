@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DatasetWriter
 
@@ -49,7 +49,7 @@ def write_segments(source: Path, out: Path, frames: int) -> int:
     """Cut every clip of a motion dataset into consecutive ``frames``-frame clips."""
     dataset = Dataset.open(source)
     count = 0
-    with DatasetWriter(out, "motion", MOTION_FEATURES, formats=("h5",),
+    with DatasetWriter(out, "motion", MOTION_ARRAYS, formats=("h5",),
                        config={"segments_of": str(source), "segment_frames": frames}) as writer:
         for clip in dataset.iter_clips(full_precision=True):
             for start in range(0, clip.num_frames - frames + 1, frames):

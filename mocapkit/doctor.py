@@ -22,6 +22,8 @@ from typing import Callable
 
 import numpy as np
 
+from mocapkit.offline.envs import ANTMAZE_ENV, KITCHEN_ENV, make_env
+
 PACKAGES = (
     ("torch", "torch"), ("mujoco", "mujoco"), ("dm_control", "dm_control"),
     ("protobuf", "google.protobuf"), ("h5py", "h5py"), ("mcap", "mcap"),
@@ -29,8 +31,6 @@ PACKAGES = (
     ("numpy", "numpy"), ("scipy", "scipy"),
     ("foxglove-schemas-protobuf", "foxglove_schemas_protobuf"),
 )
-KITCHEN_TASKS = ("microwave", "kettle", "bottom burner", "light switch")
-ANTMAZE_ENV = "AntMaze_Medium_Diverse_GR-v4"
 
 
 @dataclass
@@ -52,6 +52,13 @@ def _version(module_name: str) -> str:
                                                                               module_name)
         version = metadata.version(dist)
     return str(version)
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Swallow import-time notices (gymnasium-robotics prints one about Adroit on stderr)."""
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        yield
 
 
 def check_imports() -> list[CheckResult]:
@@ -122,26 +129,9 @@ def _dm_control_tracking() -> str:
             f"reset + step, reward {float(timestep.reward):.3f}")
 
 
-@contextlib.contextmanager
-def _quiet():
-    """Swallow import-time notices (gymnasium-robotics prints one about Adroit on stderr)."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        yield
-
-
-def import_gymnasium_robotics():
-    """`gymnasium` with gymnasium-robotics' environments registered, quietly."""
-    import gymnasium as gym
-
-    with _quiet():
-        import gymnasium_robotics
-    gym.register_envs(gymnasium_robotics)
-    return gym
-
-
-def _gym_step(env_id: str, **kwargs) -> str:
-    gym = import_gymnasium_robotics()
-    env = gym.make(env_id, **kwargs)
+def _gym_step(env_id: str) -> str:
+    """Build ``env_id`` as mocapkit does (`offline.envs.make_env`), reset and step it."""
+    env = make_env(env_id)
     try:
         observation, _ = env.reset(seed=0)
         env.action_space.seed(0)
@@ -157,13 +147,11 @@ def check_dm_control() -> CheckResult:
 
 
 def check_kitchen() -> CheckResult:
-    return _guarded("FrankaKitchen-v1", lambda: _gym_step(
-        "FrankaKitchen-v1", tasks_to_complete=list(KITCHEN_TASKS)))
+    return _guarded(KITCHEN_ENV, lambda: _gym_step(KITCHEN_ENV))
 
 
 def check_antmaze() -> CheckResult:
-    return _guarded(ANTMAZE_ENV, lambda: _gym_step(
-        ANTMAZE_ENV, continuing_task=True, reset_target=False))
+    return _guarded(ANTMAZE_ENV, lambda: _gym_step(ANTMAZE_ENV))
 
 
 def check_minari_datasets() -> CheckResult:

@@ -28,7 +28,7 @@ from mocapkit.errors import InputError, MocapkitError, UsageError
 from mocapkit.fileio import sha256_file, sha256_json
 from mocapkit.interrupts import raise_if_pending
 from mocapkit.outputs import writes
-from mocapkit.kinematics import features as kinematic_features
+from mocapkit.kinematics import motion_arrays
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.resample import check_dt
 from mocapkit.shards.dataset import Dataset
@@ -260,21 +260,21 @@ def convert_file(source: SourceFile, config: ConvertConfig) -> list[Clip]:
 def _finish_clip(clip_id: str, qpos: np.ndarray, config: ConvertConfig, source: SourceFile,
                  source_info: dict, report: dict, license: str, citation: str,
                  place: bool = True) -> Clip:
-    from mocapkit.retarget import ground
+    from mocapkit.kinematics import ground
 
     if len(qpos) < 2:
         raise InputError(source.path, f"{clip_id}: fewer than 2 frames at dt={config.dt} s")
     if config.canonicalize:
         qpos = ground.canonicalize(qpos)
     model, _ = v2020.shared_model()
-    kinematics = kinematic_features.body_kinematics(model, qpos)  # one pass: ground + features
+    kinematics = motion_arrays.body_kinematics(model, qpos)  # one pass: ground + features
     if place:
         offset, ground_report = ground.ground_offset(kinematics, config.dt)
         qpos = qpos.copy()
         qpos[:, 2] += offset
         kinematics = kinematics.shifted(offset)
         report.update({k: float(v) for k, v in ground_report.items()})
-    arrays = kinematic_features.compute_features(qpos, config.dt, model, kinematics=kinematics)
+    arrays = motion_arrays.motion_arrays(qpos, config.dt, model, kinematics=kinematics)
     if not all(np.isfinite(a).all() for a in arrays.values()):
         raise InputError(source.path, f"{clip_id}: non-finite values after conversion")
     return Clip(
@@ -289,7 +289,7 @@ def _reshard_dm_control(source: SourceFile, config: ConvertConfig) -> Iterator[C
     kept exactly (a pure re-shard); at another dt qpos is resampled and features recomputed."""
     import h5py
 
-    from mocapkit.kinematics.motion_features import motion_features
+    from mocapkit.kinematics.vae_features import vae_features
     from mocapkit.kinematics.resample import resample_qpos
     from mocapkit.shards import dm_control_h5
     from mocapkit.sources.base import CMU_CITATION, CMU_LICENSE
@@ -312,7 +312,7 @@ def _reshard_dm_control(source: SourceFile, config: ConvertConfig) -> Iterator[C
                     "clip": clip_id}
             if abs(dt - config.dt) < 1e-9 and not config.canonicalize:
                 stored["qpos"], stored["qvel"] = qpos, qvel
-                stored["vae_features"] = motion_features(qpos, dt)
+                stored["vae_features"] = vae_features(qpos, dt)
                 yield Clip(clip_id, config.dt, stored,
                            source={"path": source.relative, "sha256": source.sha256,
                                    "output_frames": len(qpos), **info},
@@ -469,7 +469,7 @@ def _previous_clips(out: Path) -> dict[str, tuple[str, list[str]]]:
 def _write_dataset(out: Path, clips: dict[str, tuple[Clip | None, str]],
                    config: ConvertConfig) -> None:
     old = Dataset.open(out) if is_dataset(out) else None
-    with DatasetWriter(out, "motion", kinematic_features.MOTION_FEATURES,
+    with DatasetWriter(out, "motion", motion_arrays.MOTION_ARRAYS,
                        formats=config.formats, shard_bytes=config.shard_bytes,
                        config={"convert": config.to_json()}) as writer:
         for clip_id in sorted(clips):

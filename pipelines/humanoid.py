@@ -37,7 +37,7 @@ from mocapkit.pipelines.runner import (
 )
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import manifest_sha256
-from mocapkit.train import provenance as prov
+from mocapkit import provenance as prov
 from mocapkit.train.config import (
     PriorTrainConfig, VAETrainConfig, config_to_dict, replace_config,
 )

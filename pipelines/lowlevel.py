@@ -21,7 +21,7 @@ from mocapkit.errors import UsageError
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
 from mocapkit.rl.lowlevel import LowLevelTrainConfig, train_lowlevel
-from mocapkit.train import provenance
+from mocapkit import provenance
 from mocapkit.train.distributed import DistContext
 
 

@@ -9,7 +9,7 @@ pipeline call; paths are resolved to absolute ones before they are recorded.
   sample_stage(SampleConfig)                prior + VAE + dataset -> a `motion` dataset of
                                             continuations of a real clip
 
-Provenance (sha256 hashes, `mocapkit.train.provenance`): a VAE checkpoint records its dataset's
+Provenance (sha256 hashes, `mocapkit.provenance`): a VAE checkpoint records its dataset's
 manifest; a latent dataset records its source dataset's manifest and the encoder checkpoint; a
 prior checkpoint records the latents' manifest and both of those; samples record all three and
 the prior checkpoint. Stages refuse inputs whose records disagree (`ProvenanceError`).
@@ -30,11 +30,11 @@ from mocapkit.data.windows import MotionWindows, Segment
 from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import is_occupied, read_json
 from mocapkit.models.prior import PriorConfig, offline_prior_config
-from mocapkit.models.vae import FEATURES_KEY
+from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
-from mocapkit.train import provenance
+from mocapkit import provenance
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
 from mocapkit.train.distributed import DistContext, setup_distributed
 from mocapkit.train.run_dir import RunDir
@@ -110,7 +110,7 @@ def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainCo
     """Train the motion VAE on the train segments of ``data`` (``config.val_clips`` split).
 
     Windows of ``config.window`` frames (every frame an anchor, padded and masked at segment
-    ends) normalised with the manifest statistics; metrics on whole train / validation
+    ends) normalized with the manifest statistics; metrics on whole train / validation
     segments. ``data`` may be None with ``resume`` (``config.data`` is used). Returns the
     metrics of RUN/metrics.json (rank 0; {} on other ranks). The process group of a torchrun
     launch is joined, not torn down.
@@ -118,23 +118,23 @@ def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainCo
     data_path = input_path(data, config.data if resume else None,
                             "--data is required (--resume RUN alone reads it from the run)")
     dataset = open_dataset(data_path, "motion", "--data")
-    if FEATURES_KEY not in [spec.name for spec in dataset.features]:
-        raise UsageError(f"--data {data_path}: no {FEATURES_KEY} feature (convert it again "
+    if VAE_FEATURES_KEY not in [spec.name for spec in dataset.features]:
+        raise UsageError(f"--data {data_path}: no {VAE_FEATURES_KEY} feature (convert it again "
                          "with this mocapkit)")
     config = dataclasses.replace(config, data=str(data_path))
     train_segments, val_segments = split_segments(dataset, config.val_clips)
-    windows = MotionWindows(dataset, [FEATURES_KEY], config.window, segments=train_segments)
-    mean, std = windows.mean[FEATURES_KEY], windows.std[FEATURES_KEY]
+    windows = MotionWindows(dataset, [VAE_FEATURES_KEY], config.window, segments=train_segments)
+    mean, std = windows.mean[VAE_FEATURES_KEY], windows.std[VAE_FEATURES_KEY]
 
-    def normalised(segments: Sequence[Segment]) -> list[torch.Tensor]:
+    def normalized(segments: Sequence[Segment]) -> list[torch.Tensor]:
         return [torch.from_numpy((x - mean) / std)
-                for x in segment_arrays(dataset, segments, FEATURES_KEY)]
+                for x in segment_arrays(dataset, segments, VAE_FEATURES_KEY)]
 
     from mocapkit.train.trainers import train_vae
 
     return train_vae(config, windows, out, feature_mean=torch.from_numpy(mean),
-                     feature_std=torch.from_numpy(std), train_clips=normalised(train_segments),
-                     val_clips=normalised(val_segments),
+                     feature_std=torch.from_numpy(std), train_clips=normalized(train_segments),
+                     val_clips=normalized(val_segments),
                      provenance={provenance.DATA_MANIFEST: dataset.manifest_sha256},
                      resume=resume, progress=progress,
                      ctx=ctx or setup_distributed(config.device))
@@ -232,7 +232,7 @@ def train_prior_stage(latents: str | Path | None, out: str | Path, config: Prior
                       ctx: DistContext | None = None) -> dict[str, Any]:
     """Train the latent prior on the train segments of ``latents`` (``config.val_clips``).
 
-    Windows of ``seq_len + 1`` frames of (mean, std), unnormalised (context sampled from
+    Windows of ``seq_len + 1`` frames of (mean, std), unnormalized (context sampled from
     q(z|x), targets tanh(mean)); validation windows every ``seq_len`` frames over the
     validation segments (each target frame predicted once). Returns RUN/metrics.json's figures
     (rank 0): ``val_nll_per_dim`` and the two baselines on the same targets.
@@ -345,9 +345,9 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
     ``round(seconds / dt)`` generated frames; its report has the plausibility figures of the
     generated frames (`kinematics.plausibility`) and ``context_frames``. Returns the path."""
     from mocapkit.clip import Clip
-    from mocapkit.kinematics import features as kinematic_features
+    from mocapkit.kinematics import motion_arrays
     from mocapkit.kinematics import v2020
-    from mocapkit.kinematics.features import BodyKinematics
+    from mocapkit.kinematics.motion_arrays import BodyKinematics
     from mocapkit.kinematics.plausibility import plausibility
     from mocapkit.models.continuation import continue_motion
     from mocapkit.shards.writer import DatasetWriter
@@ -378,7 +378,7 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
         raise ProvenanceError(f"clip {clip_id} has dt {entry.dt} s, VAE {config.vae} "
                               f"{vae.config.model.dt} s")
     start = max(0, frame - config.context_frames)
-    features = dataset.read_clip(clip_id, [FEATURES_KEY]).arrays[FEATURES_KEY][start:frame]
+    features = dataset.read_clip(clip_id, [VAE_FEATURES_KEY]).arrays[VAE_FEATURES_KEY][start:frame]
     source_clip = dataset.read_clip(clip_id, ["qpos"], full_precision=True)
     context_qpos = source_clip.arrays["qpos"][start:frame]
     steps = max(1, round(config.seconds / entry.dt))
@@ -391,14 +391,14 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
                          provenance.DATA_MANIFEST: dataset.manifest_sha256 or ""}
     settings = {k: list(v) if isinstance(v, tuple) else v
                 for k, v in dataclasses.asdict(config).items()}
-    with DatasetWriter(out, "motion", kinematic_features.MOTION_FEATURES,
+    with DatasetWriter(out, "motion", motion_arrays.MOTION_ARRAYS,
                        formats=config.formats, config={"sample": settings},
                        provenance=sample_provenance) as writer:
         for k, generated in enumerate(continuations):
             head = context_qpos if config.include_context else context_qpos[:0]
             qpos = np.concatenate((head, generated))
-            kinematics = kinematic_features.body_kinematics(model, qpos)
-            arrays = kinematic_features.compute_features(qpos, entry.dt, model,
+            kinematics = motion_arrays.body_kinematics(model, qpos)
+            arrays = motion_arrays.motion_arrays(qpos, entry.dt, model,
                                                          kinematics=kinematics)
             tail = slice(len(head), None)
             report = plausibility(qpos[tail], entry.dt, model, BodyKinematics(

@@ -17,7 +17,7 @@ from mocapkit.sources.synthetic import (
 from conftest import shared_file
 from mocapkit.errors import InputError, UsageError
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.features import compute_features
+from mocapkit.kinematics.motion_arrays import motion_arrays
 from mocapkit.kinematics.resample import lerp, output_times
 from mocapkit.kinematics import quaternions as quat
 from mocapkit.retarget import smpl
@@ -52,7 +52,7 @@ def convert(tmp_path: Path, motion, name: str = "clip_poses.npz", fps: float = 1
 
 def bodies(qpos: np.ndarray) -> dict[str, np.ndarray]:
     """Tracked body world positions (T, 3) from MuJoCo."""
-    positions = compute_features(qpos, DT)["body_positions"].reshape(len(qpos), 31, 3)
+    positions = motion_arrays(qpos, DT)["body_positions"].reshape(len(qpos), 31, 3)
     return {name: positions[:, i] for name, i in BODY.items()}
 
 
@@ -191,7 +191,7 @@ def test_zero_pose_limbs_follow_smpl_not_the_v2020_rest_pose(tmp_path):
         assert np.all(angle_deg(forearm[:, :2], smpl_forearm[:2]) < 2.0)  # horizontal plane (x, y)
         assert np.all(angle_deg(forearm, smpl_forearm) < 6.0)
     # Trunk upright, facing SMPL's heading (world -y): root and spine body frames are the turn.
-    features = compute_features(result.qpos, DT)
+    features = motion_arrays(result.qpos, DT)
     quats = features["body_quaternions"].reshape(-1, 31, 4)
     for name in ("lowerback", "upperback", "thorax", "lowerneck", "upperneck", "head"):
         assert same_rotation(quats[:, BODY[name]].T, wxyz(turn)[:, None])
@@ -227,7 +227,7 @@ def test_v2020_body_kinematics_agree_with_mujoco(tmp_path):
     names = list(v2020.TRACKED_BODY_NAMES)
     ours = retarget._positions(chain.bodies, qpos[:, :3].T, orientations,
                                [chain.index[n] for n in names])
-    features = compute_features(qpos, DT)
+    features = motion_arrays(qpos, DT)
     np.testing.assert_allclose(ours.transpose(2, 1, 0).reshape(len(qpos), 93),
                                features["body_positions"], atol=1e-9)
     reference = features["body_quaternions"].reshape(len(qpos), 31, 4)
@@ -242,7 +242,7 @@ def test_pure_knee_flexion_moves_only_the_knee_hinges(tmp_path):
     # Flexion about the knee's hinge axis as the aligned pose places it (in the SMPL frame):
     # exactly the tibia hinges move.
     turn = Rotation.from_rotvec(Y_UP_TO_Z_UP)
-    tibia_quats = compute_features(rest.qpos, DT)["body_quaternions"].reshape(-1, 31, 4)[0]
+    tibia_quats = motion_arrays(rest.qpos, DT)["body_quaternions"].reshape(-1, 31, 4)[0]
     motion = zero_pose(2)
     for side, joint in (("l", 3), ("r", 4)):
         tibia = Rotation.from_quat(tibia_quats[BODY[f"{side}tibia"], [1, 2, 3, 0]])

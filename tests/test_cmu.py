@@ -15,8 +15,8 @@ from conftest import shared_file
 from scipy.spatial.transform import Rotation
 
 from mocapkit.errors import InputError
-from mocapkit.kinematics import features, v2020
-from mocapkit.retarget import ground
+from mocapkit.kinematics import motion_arrays, v2020
+from mocapkit.kinematics import ground
 from mocapkit.retarget.cmu import Y_UP_TO_Z_UP, retarget_cmu
 from mocapkit.sources import cmu
 from mocapkit.sources.base import CMU_CITATION, CMU_LICENSE
@@ -194,7 +194,7 @@ def test_tiny_skeleton_in_radians_with_short_lines(tmp_path):
     skeleton = cmu.read_asf(tmp_path / "tiny.asf")
     assert not skeleton.degrees and skeleton.length_unit_m == pytest.approx(0.0254)
     assert skeleton.root_order == ("tx", "ty", "tz", "rz", "ry", "rx")
-    np.testing.assert_allclose(skeleton.bones["a"].direction, [0, 1, 0])  # normalised
+    np.testing.assert_allclose(skeleton.bones["a"].direction, [0, 1, 0])  # normalized
     rng = np.random.default_rng(1)
     values = np.round(rng.uniform(-1, 1, (5, 9)), 3)
     values[0, 6] = 0.5  # "a 0.5" is shorter than the 8-byte words that check names
@@ -351,7 +351,7 @@ def limb_angles(source: cmu.SourceMotion, clip_asf_angles: bool) -> dict[str, np
             values[:, index[f"{name[:-2]}.{name[-2:]}"]] = np.degrees(retargeted.qpos[:, 7 + j])
     sampled = cmu.AmcMotion(motion.path, values, motion.columns, motion.frame_numbers[frames])
     ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in cmu.bone_end_positions(skeleton, sampled).items()}
-    bodies = features.compute_features(retargeted.qpos, dt)["body_positions"]
+    bodies = motion_arrays.motion_arrays(retargeted.qpos, dt)["body_positions"]
     bodies = bodies.reshape(len(frames), -1, 3)
     position = {name: bodies[:, i] for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}
     angles = {}
@@ -417,7 +417,7 @@ def test_reexpressed_bones_keep_the_asf_pose(tmp_path, skeleton):
         assert np.abs(femur - source.data.motion.channel(f"{side}femur")).max() > 1.0
     ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in cmu.bone_end_positions(
         changed, source.data.motion).items()}
-    bodies = features.compute_features(qpos, 0.005)["body_positions"].reshape(4, -1, 3)
+    bodies = motion_arrays.motion_arrays(qpos, 0.005)["body_positions"].reshape(4, -1, 3)
     at = {name: bodies[:, i] for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}
     for side in "lr":
         for (body, child), (start, end) in [(("femur", "tibia"), ("hipjoint", "femur")),
@@ -460,7 +460,7 @@ def test_feet_on_the_ground_real_clip(bundled):
     assert 0.5 < report["contact_fraction"] < 1.0  # forward jumps: airborne phases
     assert report["foot_skate_cm_per_s"] < 10.0
     model, _ = v2020.shared_model()
-    lowest = ground.foot_points(features.body_kinematics(model, qpos))[..., 2].min(axis=1)
+    lowest = ground.foot_points(motion_arrays.body_kinematics(model, qpos))[..., 2].min(axis=1)
     assert abs(np.quantile(lowest, 0.05)) < 0.01  # standing: the lowest point at z = 0
     assert 0.0 < np.quantile(lowest, 0.25) < 0.03
     assert lowest.max() > 0.1  # and well above it in the jumps
@@ -474,7 +474,7 @@ def test_dm_control_tracking_accepts_a_converted_clip(tmp_path, bundled):
     qpos, _ = ground.place_on_ground(retarget_cmu(bundled, dt).qpos, dt)
     path = tmp_path / "clips.h5"
     with h5py.File(path, "w") as handle:
-        write_clip_group(handle, bundled.clip_id, dt, features.compute_features(qpos, dt))
+        write_clip_group(handle, bundled.clip_id, dt, motion_arrays.motion_arrays(qpos, dt))
     env = dm_control_tracking_env(path, [bundled.clip_id], ref_steps=(1, 2))
     for _ in range(3):  # random start frames; reset raises if the initial error exceeds 1e-2
         env.reset()

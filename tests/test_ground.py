@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocapkit.kinematics import features, v2020
-from mocapkit.retarget import ground
+from mocapkit.kinematics import motion_arrays, v2020
+from mocapkit.kinematics import ground
 
 DT = 0.03
 
@@ -26,7 +26,7 @@ def standing(num_frames: int, height: float = v2020.UPRIGHT_ROOT_HEIGHT) -> np.n
 def lowest_foot_heights(qpos: np.ndarray) -> np.ndarray:
     """(T,) lowest point of all foot and toe geoms."""
     model, _ = v2020.shared_model()
-    return ground.foot_points(features.body_kinematics(model, qpos))[..., 2].min(1)
+    return ground.foot_points(motion_arrays.body_kinematics(model, qpos))[..., 2].min(1)
 
 
 def test_lowest_points_of_spheres_capsules_and_boxes():
@@ -117,8 +117,8 @@ def test_heading_and_canonicalize():
     np.testing.assert_array_equal(out[:, 2], qpos[:, 2])
     np.testing.assert_array_equal(out[:, 7:], qpos[:, 7:])
     # the whole clip moved rigidly: every body is turned by -yaw[0] about the first root
-    before = features.compute_features(qpos, DT)["body_positions"].reshape(num_frames, -1, 3)
-    after = features.compute_features(out, DT)["body_positions"].reshape(num_frames, -1, 3)
+    before = motion_arrays.motion_arrays(qpos, DT)["body_positions"].reshape(num_frames, -1, 3)
+    after = motion_arrays.motion_arrays(out, DT)["body_positions"].reshape(num_frames, -1, 3)
     turn = Rotation.from_euler("z", -yaw[0])
     expected = turn.apply((before - [*qpos[0, :2], 0.0]).reshape(-1, 3)).reshape(before.shape)
     np.testing.assert_allclose(after, expected, atol=1e-9)

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mocapkit.kinematics import features, resample, v2020
+from mocapkit.kinematics import motion_arrays, resample, v2020
 
 
 def random_qpos(rng, index, num_frames):
@@ -39,7 +39,7 @@ def test_features_equal_dm_control_get_features(rng, v2020_model):
     physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
     qpos = random_qpos(rng, index, 20)
     qvel = rng.normal(size=(20, 62))
-    ours = features.compute_features(qpos, 0.03, qvel=qvel)
+    ours = motion_arrays.motion_arrays(qpos, 0.03, qvel=qvel)
     for t in range(len(qpos)):
         utils.set_walker(physics, walker, qpos[t], qvel[t])
         physics.forward()
@@ -47,7 +47,7 @@ def test_features_equal_dm_control_get_features(rng, v2020_model):
         for name, value in reference.items():
             np.testing.assert_allclose(ours[name][t], np.ravel(value), rtol=0, atol=1e-9,
                                        err_msg=name)
-    assert set(ours) == {spec.name for spec in features.MOTION_FEATURES}
+    assert set(ours) == {spec.name for spec in motion_arrays.MOTION_ARRAYS}
 
 
 def test_central_differences_recover_constant_velocity(v2020_model):
@@ -62,7 +62,7 @@ def test_central_differences_recover_constant_velocity(v2020_model):
     for t in range(1, num_frames):
         qpos[t] = qpos[t - 1]
         mujoco.mj_integratePos(model, qpos[t], qvel_true, dt)
-    qvel = features.finite_difference_qvel(model, qpos, dt)
+    qvel = motion_arrays.finite_difference_qvel(model, qpos, dt)
     assert qvel.shape == (num_frames, 62)  # no frame dropped
     np.testing.assert_allclose(qvel, np.tile(qvel_true, (num_frames, 1)), atol=1e-9)
 

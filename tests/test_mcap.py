@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_strea
 from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.errors import InputError, UsageError
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.shards import foxglove
 from mocapkit.shards.mcap_shard import (CHUNK_BYTES, RAW_TOPIC, SCENE_TOPIC, TRANSFORMS_TOPIC,
                                         mcap_clip_index, mcap_dataset_info, mcap_shard_header,
@@ -29,7 +29,7 @@ from mocapkit.shards.mcap_shard import (CHUNK_BYTES, RAW_TOPIC, SCENE_TOPIC, TRA
 from mocapkit.sources.synthetic import synthetic_clip
 
 LENGTHS = (37, 420, 1)  # 420 frames span several raw and transform chunks
-NAMES = [spec.name for spec in MOTION_FEATURES]
+NAMES = [spec.name for spec in MOTION_ARRAYS]
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def clips() -> list[Clip]:
 @pytest.fixture(scope="module")
 def shard(tmp_path_factory, clips):
     path = tmp_path_factory.mktemp("mcap") / "shard.mcap"
-    write_mcap_shard(path, clips, MOTION_FEATURES, kind="motion",
+    write_mcap_shard(path, clips, MOTION_ARRAYS, kind="motion",
                      metadata={"dataset": "unit-test", "fps": "33.333"})
     return path
 
@@ -72,7 +72,7 @@ def test_round_trip_is_bit_identical(shard, clips):
 def test_float64_arrays_are_stored_as_their_float32_values(tmp_path, clips):
     wide = Clip("wide", 0.03, {name: clips[0].arrays[name].astype(np.float64) + 1e-9
                                for name in NAMES})
-    write_mcap_shard(tmp_path / "a.mcap", [wide], MOTION_FEATURES, kind="motion")
+    write_mcap_shard(tmp_path / "a.mcap", [wide], MOTION_ARRAYS, kind="motion")
     back = read_mcap_shard(tmp_path / "a.mcap")[0]
     for name in NAMES:
         assert np.array_equal(back.arrays[name], wide.arrays[name].astype(np.float32))
@@ -86,7 +86,7 @@ def test_raw_topic_is_cdr_float32_arrays_in_feature_order(shard, clips):
     assert (channel.message_encoding, schema.encoding) == ("cdr", "ros2msg")
     assert schema.name == "mocapkit/msg/MotionFrame"
     assert schema.data.decode().splitlines() == [
-        f"float32[{spec.size}] {spec.name}" for spec in MOTION_FEATURES]
+        f"float32[{spec.size}] {spec.name}" for spec in MOTION_ARRAYS]
     messages = [message for _, message in _messages(shard, RAW_TOPIC)]
     assert len(messages) == sum(LENGTHS)
     frames = np.concatenate([np.concatenate([clip.arrays[n].reshape(clip.num_frames, -1)
@@ -198,12 +198,12 @@ def test_metadata_records_give_clip_boundaries_and_provenance(shard, clips):
     dataset = records[0].metadata
     assert dataset["kind"] == "motion" and dataset["dataset"] == "unit-test"
     assert [(f["name"], f["shape"], f["units"]) for f in json.loads(dataset["features"])] == \
-        [(s.name, list(s.shape), s.units) for s in MOTION_FEATURES]
+        [(s.name, list(s.shape), s.units) for s in MOTION_ARRAYS]
     assert records[2].metadata["source_path"] == clips[1].source["path"]
     assert json.loads(records[2].metadata["report"]) == clips[1].report
     info = mcap_dataset_info(shard)
-    assert mcap_shard_header(shard) == ("motion", MOTION_FEATURES)
-    assert info["features"] == MOTION_FEATURES and info["frames"] == sum(LENGTHS)
+    assert mcap_shard_header(shard) == ("motion", MOTION_ARRAYS)
+    assert info["features"] == MOTION_ARRAYS and info["frames"] == sum(LENGTHS)
     assert info["metadata"] == {"dataset": "unit-test", "fps": "33.333"}
 
 
@@ -242,7 +242,7 @@ def test_chunks_are_zstd_bounded_and_crcs_check(shard):
 
 
 def test_same_input_gives_identical_bytes(tmp_path, clips, shard):
-    write_mcap_shard(tmp_path / "again.mcap", clips, MOTION_FEATURES, kind="motion",
+    write_mcap_shard(tmp_path / "again.mcap", clips, MOTION_ARRAYS, kind="motion",
                      metadata={"fps": "33.333", "dataset": "unit-test"})
     assert (tmp_path / "again.mcap").read_bytes() == shard.read_bytes()
 
@@ -252,11 +252,11 @@ def test_exception_mid_write_leaves_no_partial_file(tmp_path, clips):
     broken.arrays["joints"] = clips[0].arrays["joints"][:, :10]  # wrong width, found mid-write
     path = tmp_path / "shard.mcap"
     with pytest.raises(ValueError, match="joints"):
-        write_mcap_shard(path, [clips[1], broken], MOTION_FEATURES, kind="motion")
+        write_mcap_shard(path, [clips[1], broken], MOTION_ARRAYS, kind="motion")
     assert list(tmp_path.iterdir()) == []
     path.write_bytes(b"previous")
     with pytest.raises(ValueError):
-        write_mcap_shard(path, [clips[1], broken], MOTION_FEATURES, kind="motion")
+        write_mcap_shard(path, [clips[1], broken], MOTION_ARRAYS, kind="motion")
     assert path.read_bytes() == b"previous" and list(tmp_path.iterdir()) == [path]
 
 
@@ -269,7 +269,7 @@ def test_rejects_what_the_raw_topic_cannot_hold(tmp_path, clips):
         write_mcap_shard(path, clips[:1], (FeatureSpec("Bad-Name", (3,), "", ""),),
                          kind="latent")
     with pytest.raises(ValueError, match="body_positions"):
-        write_mcap_shard(path, clips[:1], MOTION_FEATURES[:2], kind="motion")
+        write_mcap_shard(path, clips[:1], MOTION_ARRAYS[:2], kind="motion")
     ints = Clip("ints", 0.03, {"steps": np.zeros((4, 2), np.int32)})
     with pytest.raises(ValueError, match="not float"):
         write_mcap_shard(path, [ints], (FeatureSpec("steps", (2,), "", ""),), kind="offline")

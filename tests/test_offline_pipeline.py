@@ -21,7 +21,7 @@ from mocapkit.offline.rollout import PriorLatents
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.offline.training import train_bc
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train import provenance
+from mocapkit import provenance
 from mocapkit.train.run_dir import load_checkpoint
 from mocapkit.train.trainers import load_trained
 

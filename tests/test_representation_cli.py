@@ -18,7 +18,7 @@ from cli_helpers import invoke, one_line, read_log
 from mocapkit.data.latents import latent_provenance
 from mocapkit.data.windows import MotionWindows
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.models.encoding import encoder_receptive_field
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
@@ -39,7 +39,7 @@ TINY_PRIOR = ["--steps", "8", "--batch-size", "4", "--seq-len", "8", "--layers",
 
 
 def write_motion(root: Path, clips) -> Path:
-    with DatasetWriter(root, "motion", MOTION_FEATURES) as writer:
+    with DatasetWriter(root, "motion", MOTION_ARRAYS) as writer:
         for clip in clips:
             writer.add(clip)
     return root
@@ -93,8 +93,8 @@ def test_train_vae_writes_config_checkpoints_metrics_and_log(vae_run, data):
                 "val_joint_angle_error_deg"):
         assert np.isfinite(metrics[key]) and metrics[key] > 0, key
     assert [int(r["step"]) for r in read_log(vae_run)] == list(range(1, 7))
-    # the VAE normalises with the dataset's manifest statistics
-    mean, std = Dataset.open(data).stats("vae_features").normalisation()
+    # the VAE normalizes with the dataset's manifest statistics
+    mean, std = Dataset.open(data).stats("vae_features").normalization()
     model = load_trained(vae_run).model
     np.testing.assert_allclose(model.feature_mean.numpy(), mean, rtol=1e-6)
     np.testing.assert_allclose(model.feature_std.numpy(), std, rtol=1e-6)

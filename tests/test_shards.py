@@ -12,7 +12,7 @@ import pytest
 from mocapkit.clip import FeatureSpec
 from mocapkit.errors import UsageError
 from mocapkit.fileio import sha256_file
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.rewrite import export_dataset, merge_datasets
 from mocapkit.shards.stats import FeatureStats
@@ -22,7 +22,7 @@ from mocapkit.sources.synthetic import synthetic_clip
 
 
 def write_motion(root, clips, formats=("h5",), shard_bytes=10**9):
-    with DatasetWriter(root, "motion", MOTION_FEATURES, formats=formats,
+    with DatasetWriter(root, "motion", MOTION_ARRAYS, formats=formats,
                        shard_bytes=shard_bytes, config={"test": True}) as writer:
         for clip in clips:
             writer.add(clip, cache_key="k-" + clip.clip_id)
@@ -45,12 +45,12 @@ def test_h5_round_trip_and_manifest(tmp_path, clips):
         assert (dataset.root / shard.path).stat().st_size == shard.bytes
     for clip in clips:
         stored = dataset.read_clip(clip.clip_id)
-        for spec in MOTION_FEATURES:
+        for spec in MOTION_ARRAYS:
             assert stored.arrays[spec.name].dtype == np.float32
             np.testing.assert_array_equal(stored.arrays[spec.name],
                                           clip.arrays[spec.name].astype(np.float32))
         exact = dataset.read_clip(clip.clip_id, full_precision=True)
-        for spec in MOTION_FEATURES:  # the dm_control layer keeps float64 exactly
+        for spec in MOTION_ARRAYS:  # the dm_control layer keeps float64 exactly
             expected = clip.arrays[spec.name]
             if spec.name == "vae_features":  # not in dm_control's layout: the stored float32
                 expected = expected.astype(np.float32).astype(np.float64)
@@ -61,7 +61,7 @@ def test_h5_round_trip_and_manifest(tmp_path, clips):
     raw = json.loads((dataset.root / "manifest.json").read_text())
     assert raw["format_version"] == 1 and raw["kind"] == "motion"
     assert raw["config"] == {"test": True}
-    assert [f["name"] for f in raw["features"]] == [s.name for s in MOTION_FEATURES]
+    assert [f["name"] for f in raw["features"]] == [s.name for s in MOTION_ARRAYS]
 
 
 def test_dm_control_reads_shards_and_tracking_task_initialises(tmp_path, clips):
@@ -94,7 +94,7 @@ def test_same_clips_give_identical_bytes(tmp_path, clips):
 def test_exception_mid_write_leaves_nothing(tmp_path, clips):
     root = tmp_path / "ds"
     with pytest.raises(RuntimeError):
-        with DatasetWriter(root, "motion", MOTION_FEATURES, formats=("h5",),
+        with DatasetWriter(root, "motion", MOTION_ARRAYS, formats=("h5",),
                            shard_bytes=1) as writer:
             writer.add(clips[0])  # a full shard is written to the staging area
             raise RuntimeError("boom")
@@ -107,7 +107,7 @@ def test_exception_mid_rewrite_keeps_the_old_dataset(tmp_path, clips):
     write_motion(root, clips[:1])
     before = {p.name: p.read_bytes() for p in root.iterdir()}
     with pytest.raises(ValueError, match="missing features"):
-        with DatasetWriter(root, "motion", MOTION_FEATURES, formats=("h5",)) as writer:
+        with DatasetWriter(root, "motion", MOTION_ARRAYS, formats=("h5",)) as writer:
             writer.add(clips[1])
             broken = synthetic_clip("CMU_009_09", 10)
             del broken.arrays["qvel"]
@@ -189,7 +189,7 @@ def test_export_round_trip_h5_mcap_h5_is_exact(tmp_path, clips):
         original = source.read_clip(clip.clip_id)
         via_mcap = mcap.read_clip(clip.clip_id)
         again = back.read_clip(clip.clip_id)
-        for spec in MOTION_FEATURES:
+        for spec in MOTION_ARRAYS:
             np.testing.assert_array_equal(via_mcap.arrays[spec.name], original.arrays[spec.name])
             np.testing.assert_array_equal(again.arrays[spec.name], original.arrays[spec.name])
     assert validate(tmp_path / "back").ok and validate(tmp_path / "mcap").ok

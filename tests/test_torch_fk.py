@@ -56,12 +56,12 @@ def test_fk_equals_mj_kinematics(fk, v2020_model, rng, dtype, tol):
                           atol=10 * tol)
 
 
-def test_fk_batch_dims_and_unnormalised_root_quaternion(fk, v2020_model, rng):
+def test_fk_batch_dims_and_unnormalized_root_quaternion(fk, v2020_model, rng):
     _, index = v2020_model
     qpos = torch.from_numpy(random_poses(index, rng, 12))
     flat_pos, flat_quat = fk.from_qpos(qpos)
     scaled = qpos.clone()
-    scaled[:, 3:7] *= 3.0  # MuJoCo normalises the free joint's quaternion; so does the layer
+    scaled[:, 3:7] *= 3.0  # MuJoCo normalizes the free joint's quaternion; so does the layer
     pos, quat = fk.from_qpos(scaled.reshape(3, 4, 63))
     assert pos.shape == (3, 4, fk.nbody, 3) and quat.shape == (3, 4, fk.nbody, 4)
     torch.testing.assert_close(pos.reshape(12, -1, 3), flat_pos)

@@ -133,11 +133,11 @@ def test_float32_clips_track_like_float64_clips():
     reward math runs in float64. Lifted 2 cm so no foot contact switches on float32 rounding."""
     from mocapkit.clip import Clip
     from mocapkit.sources.synthetic import synthetic_qpos
-    from mocapkit.kinematics import features
+    from mocapkit.kinematics import motion_arrays
 
     qpos = synthetic_qpos(60, seed=1)
     qpos[:, 2] += 0.02
-    arrays = features.compute_features(qpos, 0.03)
+    arrays = motion_arrays.motion_arrays(qpos, 0.03)
     envs = [TrackingEnv([Clip("A", 0.03, {k: v.astype(dtype) for k, v in arrays.items()})], 2,
                         TrackingEnvConfig(), seed=4) for dtype in ("float32", "float64")]
     assert envs[0].references.tables["joints"].dtype == np.float32

@@ -19,7 +19,7 @@ from torch import nn
 from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
-from mocapkit.train import provenance
+from mocapkit import provenance
 from mocapkit.train.config import (
     CONFIG_KINDS, PriorTrainConfig, TrainConfig, VAETrainConfig, config_from_dict,
     config_to_dict, replace_config,
@@ -157,7 +157,7 @@ def test_datasets_with_their_own_order_are_sampled_in_it():
 
 # -- run directories, checkpoints, resume ---------------------------------------------------
 class RandomWindows(torch.utils.data.Dataset):
-    """Random normalised VAE windows; can fail on a chosen item to simulate a crash."""
+    """Random normalized VAE windows; can fail on a chosen item to simulate a crash."""
 
     def __init__(self, count=12, window=16, seed=0, fail_at=None):
         g = torch.Generator().manual_seed(seed)

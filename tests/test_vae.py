@@ -9,9 +9,9 @@ from scipy.spatial.transform import Rotation
 
 from mocapkit.kinematics import v2020
 from mocapkit.models.losses import gaussian_kl
-from mocapkit.kinematics.motion_features import (
-    FEATURE_NAMES, FEATURE_SLICES, NUM_FEATURES, feature_statistics, features_to_qpos,
-    integrate_root, motion_features, start_pose,
+from mocapkit.kinematics.vae_features import (
+    FEATURE_NAMES, FEATURE_SLICES, NUM_VAE_FEATURES, feature_statistics, vae_features_to_qpos,
+    integrate_root, start_pose, vae_features,
 )
 from mocapkit.models.vae import (
     RECON_OPTIMUM, MotionVAE, VAEConfig, bounded_quat_dist_squared, joint_angle_error_deg,
@@ -63,24 +63,24 @@ def assert_same_qpos(a: np.ndarray, b: np.ndarray, tol: float) -> None:
 
 # -- features ---------------------------------------------------------------------------------
 def test_feature_layout_is_documented_and_complete():
-    assert NUM_FEATURES == 66 == len(FEATURE_NAMES)
+    assert NUM_VAE_FEATURES == 66 == len(FEATURE_NAMES)
     covered = sorted(i for s in FEATURE_SLICES.values() for i in range(s.start, s.stop))
-    assert covered == list(range(NUM_FEATURES))
+    assert covered == list(range(NUM_VAE_FEATURES))
     assert FEATURE_NAMES[FEATURE_SLICES["joints"]] == v2020.JOINT_NAMES
 
 
 def test_features_invert_to_the_clip():
     qpos = smooth_clip(200)
-    features = motion_features(qpos, DT)
-    assert features.shape == (200, NUM_FEATURES)
+    features = vae_features(qpos, DT)
+    assert features.shape == (200, NUM_VAE_FEATURES)
     xy, yaw = start_pose(qpos)
-    assert_same_qpos(features_to_qpos(features, DT, xy, yaw), qpos, 1e-9)
+    assert_same_qpos(vae_features_to_qpos(features, DT, xy, yaw), qpos, 1e-9)
 
 
 def test_features_known_values_for_straight_walk():
     qpos = np.tile(v2020.rest_qpos(), (10, 1))
     qpos[:, 0] = 1.2 * DT * np.arange(10)  # 1.2 m/s along +x, facing +x
-    features = motion_features(qpos, DT)
+    features = vae_features(qpos, DT)
     np.testing.assert_allclose(features[:, 0], 1.2, atol=1e-12)  # forward
     np.testing.assert_allclose(features[:, 1:3], 0.0, atol=1e-12)  # no sideways, no turning
     np.testing.assert_allclose(features[:, 3], v2020.UPRIGHT_ROOT_HEIGHT)
@@ -92,20 +92,20 @@ def test_features_known_values_for_straight_walk():
 def test_features_are_heading_invariant(angle):
     qpos = smooth_clip(120, seed=1)
     turned = rotate_clip(qpos, angle, shift=(3.0, -1.0))
-    np.testing.assert_allclose(motion_features(turned, DT), motion_features(qpos, DT), atol=1e-9)
+    np.testing.assert_allclose(vae_features(turned, DT), vae_features(qpos, DT), atol=1e-9)
     # only the integration start differs: the features of the north clip rebuild the east one
     xy, yaw = start_pose(turned)
     turn = yaw - start_pose(qpos)[1]
     assert np.isclose(np.angle(np.exp(1j * turn)), np.angle(np.exp(1j * angle)))
-    assert_same_qpos(features_to_qpos(motion_features(qpos, DT), DT, xy, yaw), turned, 1e-9)
+    assert_same_qpos(vae_features_to_qpos(vae_features(qpos, DT), DT, xy, yaw), turned, 1e-9)
 
 
 def test_integration_ignores_padded_frames():
-    features = torch.from_numpy(motion_features(smooth_clip(50), DT))
+    features = torch.from_numpy(vae_features(smooth_clip(50), DT))
     mask = torch.ones(50, dtype=torch.bool)
     mask[40:] = False
     garbage = features.clone()
-    garbage[40:] = torch.randn(10, NUM_FEATURES) * 100
+    garbage[40:] = torch.randn(10, NUM_VAE_FEATURES) * 100
     for a, b in zip(integrate_root(features, DT, mask=mask),
                     integrate_root(garbage, DT, mask=mask)):
         torch.testing.assert_close(a[:40], b[:40])
@@ -113,25 +113,25 @@ def test_integration_ignores_padded_frames():
 
 def test_features_and_inverse_accept_negative_stride_views():
     qpos = smooth_clip(30)[::-1]  # e.g. a clip played backwards: a view, not a copy
-    np.testing.assert_array_equal(motion_features(qpos, DT), motion_features(qpos.copy(), DT))
-    features = motion_features(qpos.copy(), DT)[::-1]
-    np.testing.assert_array_equal(features_to_qpos(features, DT),
-                                  features_to_qpos(features.copy(), DT))
+    np.testing.assert_array_equal(vae_features(qpos, DT), vae_features(qpos.copy(), DT))
+    features = vae_features(qpos.copy(), DT)[::-1]
+    np.testing.assert_array_equal(vae_features_to_qpos(features, DT),
+                                  vae_features_to_qpos(features.copy(), DT))
 
 
 def test_feature_statistics_floor_constant_dims():
-    features = motion_features(np.tile(v2020.rest_qpos(), (5, 1)), DT)
+    features = vae_features(np.tile(v2020.rest_qpos(), (5, 1)), DT)
     mean, std = feature_statistics(features)
-    assert mean.shape == std.shape == (NUM_FEATURES,)
+    assert mean.shape == std.shape == (NUM_VAE_FEATURES,)
     assert (std >= 1e-3).all()
 
 
 # -- the VAE ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def clip_features() -> torch.Tensor:
-    """(2, 64, 66) float32 normalised features of two clips, and their statistics."""
-    raw = np.stack([motion_features(smooth_clip(64, seed=s), DT) for s in (0, 1)])
-    mean, std = feature_statistics(raw.reshape(-1, NUM_FEATURES))
+    """(2, 64, 66) float32 normalized features of two clips, and their statistics."""
+    raw = np.stack([vae_features(smooth_clip(64, seed=s), DT) for s in (0, 1)])
+    mean, std = feature_statistics(raw.reshape(-1, NUM_VAE_FEATURES))
     return torch.as_tensor((raw - mean) / std, dtype=torch.float32), mean, std
 
 
@@ -143,11 +143,11 @@ def vae(clip_features) -> MotionVAE:
 
 
 def test_pose_reproduces_mujoco_body_positions(vae, clip_features, v2020_model):
-    from mocapkit.kinematics.features import body_kinematics
+    from mocapkit.kinematics.motion_arrays import body_kinematics
 
     model, index = v2020_model
     features = clip_features[0][:1]
-    qpos = features_to_qpos(vae.denormalize(features)[0].double().numpy(), DT)
+    qpos = vae_features_to_qpos(vae.denormalize(features)[0].double().numpy(), DT)
     pose = vae.pose(features)
     expected = body_kinematics(model, qpos).xpos[:, index.tracked_bodies]
     assert np.abs(pose["body_pos"][0].double().numpy() - expected).max() < 2e-4  # float32
@@ -247,12 +247,12 @@ def test_a_clip_facing_north_reconstructs_facing_east(vae):
     clip is its reconstruction of the north-facing one, turned (integrated from its start)."""
     north = smooth_clip(64, seed=3)
     east = rotate_clip(north, -np.pi / 2, shift=(5.0, 2.0))
-    norm = lambda q: vae.normalize(torch.as_tensor(motion_features(q, DT), dtype=torch.float32))
+    norm = lambda q: vae.normalize(torch.as_tensor(vae_features(q, DT), dtype=torch.float32))
     recon_north = vae.denormalize(vae.reconstruct(norm(north)[None]))[0].double().numpy()
     recon_east = vae.denormalize(vae.reconstruct(norm(east)[None]))[0].double().numpy()
     np.testing.assert_allclose(recon_east, recon_north, atol=1e-5)
-    rebuilt = features_to_qpos(recon_north, DT, *start_pose(east))
-    turned = rotate_clip(features_to_qpos(recon_north, DT, *start_pose(north)), -np.pi / 2,
+    rebuilt = vae_features_to_qpos(recon_north, DT, *start_pose(east))
+    turned = rotate_clip(vae_features_to_qpos(recon_north, DT, *start_pose(north)), -np.pi / 2,
                          shift=(5.0, 2.0))
     assert_same_qpos(rebuilt, turned, 1e-6)
 

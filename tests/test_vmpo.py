@@ -21,7 +21,7 @@ from mocapkit.cli.app import app
 from mocapkit.data.latents import latent_features, latent_provenance
 from mocapkit.errors import UsageError
 from mocapkit.envs.tracking import TrackingEnv
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.rl import load_policy
 from mocapkit.rl.lowlevel import LowLevelTrainConfig, build_learner, fit_lowlevel, train_lowlevel
 from mocapkit.rl.rollout import RolloutCollector
@@ -264,7 +264,7 @@ def write_datasets(root, clips, latent_source=None):
     """A motion dataset of ``clips`` and a latent dataset claiming to encode ``latent_source``
     (default: that motion dataset)."""
     data = root / "data"
-    with DatasetWriter(data, "motion", MOTION_FEATURES, formats=("h5",)) as writer:
+    with DatasetWriter(data, "motion", MOTION_ARRAYS, formats=("h5",)) as writer:
         for clip in clips:
             writer.add(clip)
     source = Dataset.open(latent_source or data)

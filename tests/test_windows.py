@@ -1,4 +1,4 @@
-"""MotionWindows: anchors, pad masks, splits, normalisation, order, streaming, DataLoader."""
+"""MotionWindows: anchors, pad masks, splits, normalization, order, streaming, DataLoader."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mocapkit.data.windows import MotionWindows, Segment
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 
@@ -17,7 +17,7 @@ LENGTHS = {"CMU_001_01": 50, "CMU_002_01": 23, "CMU_003_01": 10}
 @pytest.fixture(scope="module")
 def dataset_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("windows") / "ds"
-    with DatasetWriter(root, "motion", MOTION_FEATURES, formats=("h5",), shard_bytes=1) as w:
+    with DatasetWriter(root, "motion", MOTION_ARRAYS, formats=("h5",), shard_bytes=1) as w:
         for i, (clip_id, frames) in enumerate(LENGTHS.items()):
             w.add(synthetic_clip(clip_id, frames, seed=i))
     return root
@@ -55,7 +55,7 @@ def test_segments_split_one_clip(dataset_root):
         MotionWindows(dataset_root, ["qpos"], window=8, segments=[Segment("CMU_001_01", 0, 51)])
 
 
-def test_normalisation_uses_manifest_statistics(dataset_root):
+def test_normalization_uses_manifest_statistics(dataset_root):
     windows = MotionWindows(dataset_root, ["joints"], window=10, stride=10, pad=False)
     raw = MotionWindows(dataset_root, ["joints"], window=10, stride=10, pad=False,
                         normalize=False)

@@ -22,7 +22,7 @@ from pathlib import Path
 from mocapkit.clip import FeatureSpec
 from mocapkit.errors import ProvenanceError
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train import provenance
+from mocapkit import provenance
 
 
 def latent_features(latent_dim: int) -> tuple[FeatureSpec, ...]:

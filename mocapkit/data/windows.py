@@ -44,7 +44,7 @@ class Segment:
 class MotionWindows(torch.utils.data.Dataset):
     """Windows of ``window`` frames every ``stride`` frames over ``segments`` of a dataset.
 
-    Items are dicts: one float32 tensor (window, D) per feature (normalised with the manifest
+    Items are dicts: one float32 tensor (window, D) per feature (normalized with the manifest
     statistics when ``normalize``), ``mask`` (window,) bool, ``segment`` and ``start`` ints.
     `batch` returns the same, stacked, for a list of indices (one vectorised gather).
     """
@@ -71,7 +71,7 @@ class MotionWindows(torch.utils.data.Dataset):
         self._seg_start = np.array([seg.start for seg in self.segments], np.int64)
         self._seg_end = np.array([seg.end for seg in self.segments], np.int64)
         self._shard_of_segment = np.array([self._shard_key(s.clip_id) for s in self.segments])
-        self.mean, self.std = self._normalisation(normalize)
+        self.mean, self.std = self._normalization(normalize)
         needed = sum(seg.frames for seg in self.segments) * \
             sum(4 * spec.size for spec in self.specs)
         self.in_memory = needed <= max_memory_bytes if in_memory is None else bool(in_memory)
@@ -92,11 +92,11 @@ class MotionWindows(torch.utils.data.Dataset):
     def _shard_key(self, clip_id: str) -> str:
         return self.dataset.manifest.clip(clip_id).shard_for(self.format)[1]
 
-    def _normalisation(self, normalize: bool) -> tuple[dict, dict]:
+    def _normalization(self, normalize: bool) -> tuple[dict, dict]:
         mean, std = {}, {}
         for spec in self.specs:
             if normalize and spec.name in self.dataset.manifest.statistics:
-                mean[spec.name], std[spec.name] = self.dataset.stats(spec.name).normalisation()
+                mean[spec.name], std[spec.name] = self.dataset.stats(spec.name).normalization()
             else:
                 mean[spec.name] = np.zeros(spec.size, np.float32)
                 std[spec.name] = np.ones(spec.size, np.float32)
@@ -128,7 +128,7 @@ class MotionWindows(torch.utils.data.Dataset):
     # -- data -----------------------------------------------------------------------------------
     def _load(self, shard: str | None = None) -> None:
         """Decode the segments (all of them, or in stream mode only ``shard``'s) into one
-        normalised float32 array per feature."""
+        normalized float32 array per feature."""
         chosen = [i for i in range(len(self.segments))
                   if shard is None or self._shard_of_segment[i] == shard]
         clip_ids = list(dict.fromkeys(self.segments[i].clip_id for i in chosen))
@@ -144,7 +144,7 @@ class MotionWindows(torch.utils.data.Dataset):
             self._offsets[i] = row
             row += seg.frames
         self._arrays = {}
-        for name, chunks in parts.items():  # normalised once, so a batch is a pure gather
+        for name, chunks in parts.items():  # normalized once, so a batch is a pure gather
             values = np.concatenate(chunks) if chunks else np.zeros((0, len(self.mean[name])),
                                                                     np.float32)
             values -= self.mean[name]

@@ -20,7 +20,7 @@ REFERENCE_FEATURES: tuple[str, ...] = (
     "position", "quaternion", "joints", "center_of_mass", "appendages", "body_positions",
     "body_quaternions", "velocity", "angular_velocity", "joints_velocity",
 )
-"""The `features.DM_CONTROL_FEATURES` the environment reads (rewards, resets, observations)."""
+"""The `motion_arrays.DM_CONTROL_ARRAYS` the environment reads (rewards, resets, observations)."""
 
 
 def _num_frames(clip: Clip) -> int:

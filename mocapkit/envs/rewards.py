@@ -25,7 +25,7 @@ REWARD_TERMS: tuple[str, ...] = (
 
 
 def bounded_quat_dist(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(...,) half the rotation angle between unit-normalised quaternions (..., 4), in [0, pi/2];
+    """(...,) half the rotation angle between unit-normalized quaternions (..., 4), in [0, pi/2];
     dm_control's `bounded_quat_dist` (sign-invariant)."""
     source = source / np.linalg.norm(source, axis=-1, keepdims=True)
     target = target / np.linalg.norm(target, axis=-1, keepdims=True)

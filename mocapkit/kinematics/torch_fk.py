@@ -386,7 +386,7 @@ class V2020ForwardKinematics(nn.Module):
 
         Args:
           root_pos: (..., 3) m, world position of the free root (qpos[0:3]).
-          root_quat: (..., 4) wxyz world orientation of the root (qpos[3:7]); normalised here.
+          root_quat: (..., 4) wxyz world orientation of the root (qpos[3:7]); normalized here.
           joints: (..., 56) radians, hinge angles in `v2020.JOINT_NAMES` order (qpos[7:]).
           bodies: (K,) distinct body ids to return (default: all, in MuJoCo order).
         Returns:
@@ -433,7 +433,7 @@ class _ForwardKinematics(torch.autograd.Function):
         force, torque, grad_angles = layer._backward(positions, quats, half_cos, half_sin,
                                                      to_rows(grad_pos), to_rows(grad_quat))
         # Unit quaternion q = (w, u) turned by a world-frame d(omega): dq = 1/2 (0, d omega) q,
-        # so dL/dq = 2 (-T.u, w T + T x u); the normalisation divides by |q| (tangent already).
+        # so dL/dq = 2 (-T.u, w T + T x u); the normalization divides by |q| (tangent already).
         torque = torque.t()
         w, u = unit[:, :1], unit[:, 1:]
         grad_unit = 2.0 * torch.cat(((-torque * u).sum(-1, keepdim=True),

@@ -1,6 +1,6 @@
 """Continuing real motion with the latent prior and decoding it with the VAE (`mocapkit sample`).
 
-1. The context frames (un-normalised `vae_features`, (C, 66)) are encoded on their own, so no
+1. The context frames (un-normalized `vae_features`, (C, 66)) are encoded on their own, so no
    frame after the context informs the latents (the encoder sees 10 frames each side).
 2. The prior continues the context latents tanh(mean) autoregressively, K samples at once.
 3. Context and continuation latents are decoded together (the decoder's receptive field spans
@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mocapkit.kinematics.motion_features import integrate_root, start_pose
+from mocapkit.kinematics.vae_features import integrate_root, start_pose
 from mocapkit.models.encoding import encode_features
 from mocapkit.models.prior import LatentPrior
 from mocapkit.models.vae import MotionVAE
@@ -28,7 +28,7 @@ def continue_motion(vae: MotionVAE, prior: LatentPrior, context_features: np.nda
     """(num_samples, steps, 63) float64 qpos continuing a real context.
 
     Args:
-      context_features: (C, 66) un-normalised `vae_features` of the context frames.
+      context_features: (C, 66) un-normalized `vae_features` of the context frames.
       context_qpos: (C, 63) their qpos (the root integration starts at the last one).
       steps: frames to generate after the context.
       temperature: the prior's sampling temperature (0: most likely component's mean).

@@ -4,7 +4,7 @@ Every clip is encoded whole, in one call, with the model in eval mode (no sampli
 the posterior ``mean`` and ``std`` (pre-tanh) and ``latent`` = tanh(mean), float32
 (`mocapkit.data.latents`). The encoder is convolutional without striding, so frame t depends on
 frames t - R .. t + R only (R = `encoder_receptive_field`): interior frames of a window encode
-exactly as in the whole clip. Features are normalised with the VAE's own statistics (those of
+exactly as in the whole clip. Features are normalized with the VAE's own statistics (those of
 the dataset it was trained on), not the encoded dataset's.
 """
 
@@ -18,7 +18,7 @@ import torch
 
 from mocapkit.clip import Clip
 from mocapkit.data.latents import latent_features, latent_provenance
-from mocapkit.models.vae import FEATURES_KEY, MotionVAE, VAEConfig
+from mocapkit.models.vae import VAE_FEATURES_KEY, MotionVAE, VAEConfig
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import Manifest
 from mocapkit.shards.writer import FORMATS, DatasetWriter
@@ -33,7 +33,7 @@ def encoder_receptive_field(config: VAEConfig) -> int:
 @torch.no_grad()
 def encode_features(vae: MotionVAE, features: np.ndarray | torch.Tensor
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 66) *un-normalised* `vae_features` of one clip -> posterior mean and std, each
+    """(T, 66) *un-normalized* `vae_features` of one clip -> posterior mean and std, each
     (T, latent_dim) float32 C-contiguous, pre-tanh (eval mode, whole sequence at once)."""
     was_training = vae.training
     vae.eval()
@@ -64,8 +64,8 @@ def encode_dataset(vae: MotionVAE, dataset: Dataset, out: str | Path, *, encoder
     total = len(dataset.clip_ids)
     with DatasetWriter(out, "latent", specs, formats=formats, config=config or {},
                        provenance=provenance) as writer:
-        for done, clip in enumerate(dataset.iter_clips([FEATURES_KEY]), start=1):
-            mean, std = encode_features(vae, clip.arrays[FEATURES_KEY])
+        for done, clip in enumerate(dataset.iter_clips([VAE_FEATURES_KEY]), start=1):
+            mean, std = encode_features(vae, clip.arrays[VAE_FEATURES_KEY])
             writer.add(latent_clip(clip, mean, std))
             if progress:
                 progress(done, total)

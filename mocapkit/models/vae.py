@@ -1,6 +1,6 @@
 """1-D convolutional motion VAE with a forward-kinematics reconstruction loss (paper App. C.1).
 
-Input: (B, T, 66) normalised `motion_features` (the model holds the per-dimension mean/std as
+Input: (B, T, 66) normalized `vae_features` (the model holds the per-dimension mean/std as
 buffers to undo it). Encoder: conv(k3, 64) -> 4 residual blocks -> conv to (mean, log-std) of a
 32-d latent per frame, no striding (one latent per frame). Decoder: conv(k3, 64) -> 4 residual
 blocks -> transposed conv back to 66 features; it reads ``tanh(z)``. Receptive field: 10 frames
@@ -34,20 +34,20 @@ from torch import Tensor, nn
 
 from mocapkit.kinematics.torch_fk import V2020ForwardKinematics, quat_angle, quat_conj, quat_rotate
 from mocapkit.models.losses import gaussian_kl, masked_mean
-from mocapkit.kinematics.features import VAE_FEATURES_SPEC
-from mocapkit.kinematics.motion_features import NUM_FEATURES, integrate_root
+from mocapkit.kinematics.motion_arrays import VAE_FEATURES_SPEC
+from mocapkit.kinematics.vae_features import NUM_VAE_FEATURES, integrate_root
 
 RECON_OPTIMUM = -0.95
 """The reconstruction loss of a perfect reconstruction: -1/2 (1 + 0.1 + 0.15 + 0.65)."""
-FEATURES_KEY = VAE_FEATURES_SPEC.name
-"""Batch key of the (B, T, 66) normalised features: the dataset feature's name."""
+VAE_FEATURES_KEY = VAE_FEATURES_SPEC.name
+"""Batch key of the (B, T, 66) normalized features: the dataset feature's name."""
 
 
 @dataclass
 class VAEConfig:
     """Architecture and loss of `MotionVAE` (defaults: the paper's, App. C.1)."""
 
-    num_features: int = NUM_FEATURES
+    num_features: int = NUM_VAE_FEATURES
     channels: int = 64
     latent_dim: int = 32
     num_res_blocks: int = 4
@@ -80,7 +80,7 @@ def _conv_stack(in_ch: int, out: nn.Module, config: VAEConfig) -> nn.Sequential:
 
 
 class MotionVAE(nn.Module):
-    """The motion VAE. ``feature_mean`` / ``feature_std`` (66,) are the normalisation statistics
+    """The motion VAE. ``feature_mean`` / ``feature_std`` (66,) are the normalization statistics
     (defaults 0 / 1; a checkpoint's state dict restores them)."""
 
     def __init__(self, config: VAEConfig = VAEConfig(), feature_mean: Tensor | None = None,
@@ -110,7 +110,7 @@ class MotionVAE(nn.Module):
     # -- the model ------------------------------------------------------------------------------
     def encode(self, features: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Posterior q(z|x): mean and std, (B, T, latent_dim) pre-tanh, from (B, T, 66)
-        normalised features. Deterministic (no sampling, no dropout/batch-norm)."""
+        normalized features. Deterministic (no sampling, no dropout/batch-norm)."""
         if mask is not None:
             features = features * mask[..., None].to(features.dtype)
         out = self.encoder(features.transpose(1, 2)).transpose(1, 2)
@@ -118,7 +118,7 @@ class MotionVAE(nn.Module):
         return mean, torch.exp(log_std.clamp(-10.0, 4.0))
 
     def decode(self, latents: Tensor) -> Tensor:
-        """(B, T, latent_dim) latents in (-1, 1) (= tanh(z)) -> (B, T, 66) normalised features."""
+        """(B, T, latent_dim) latents in (-1, 1) (= tanh(z)) -> (B, T, 66) normalized features."""
         return self.decoder(latents.transpose(1, 2)).transpose(1, 2)
 
     def forward(self, features: Tensor, mask: Tensor | None = None, sample: bool = True
@@ -136,7 +136,7 @@ class MotionVAE(nn.Module):
         return (features - self.feature_mean) / self.feature_std
 
     def pose(self, features: Tensor, mask: Tensor | None = None) -> dict[str, Tensor]:
-        """Poses of (B, T, 66) *normalised* features, integrated from XY 0 / yaw 0:
+        """Poses of (B, T, 66) *normalized* features, integrated from XY 0 / yaw 0:
         ``root_pos`` (B,T,3), ``root_quat`` (B,T,4), ``joints`` (B,T,56), ``body_pos``
         (B,T,31,3) and ``body_quat`` (B,T,31,4) of the tracked bodies (world), and
         ``appendages`` (B,T,5,3) in the root frame."""
@@ -167,10 +167,10 @@ class MotionVAE(nn.Module):
                 "r_app": r_app, "r_bq": r_bq}
 
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Training loss of a batch ``{"vae_features": (B, T, 66) normalised, "mask": (B, T)
+        """Training loss of a batch ``{"vae_features": (B, T, 66) normalized, "mask": (B, T)
         bool (optional, True = valid)}`` (`MotionWindows` items): ``loss`` (to minimise) and its
         terms, scalars averaged over valid frames (``kl`` per latent dim)."""
-        features, mask = batch[FEATURES_KEY], batch.get("mask")
+        features, mask = batch[VAE_FEATURES_KEY], batch.get("mask")
         out = self(features, mask)
         with torch.no_grad():
             reference = self.pose(features, mask)
@@ -183,7 +183,7 @@ class MotionVAE(nn.Module):
 
     @torch.no_grad()
     def reconstruct(self, features: Tensor, mask: Tensor | None = None) -> Tensor:
-        """Encode to the posterior mean and decode: (B, T, 66) normalised -> normalised."""
+        """Encode to the posterior mean and decode: (B, T, 66) normalized -> normalized."""
         mean, _ = self.encode(features, mask)
         return self.decode(torch.tanh(mean))
 
@@ -246,7 +246,7 @@ def joint_angle_error_deg(reference: dict[str, Tensor], pose: dict[str, Tensor])
 def reconstruction_metrics(vae: MotionVAE, clips) -> dict[str, float]:
     """Whole clips encoded and decoded at once (posterior mean), metrics averaged over all
     frames of all clips: ``mpjpe_cm``, ``root_orientation_error_deg``,
-    ``joint_angle_error_deg``. ``clips``: iterable of (T, 66) normalised feature tensors.
+    ``joint_angle_error_deg``. ``clips``: iterable of (T, 66) normalized feature tensors.
     The reconstruction is integrated from the clip's true start, so root orientation errors
     include heading drift accumulated over the clip."""
     was_training = vae.training

@@ -8,13 +8,30 @@ light switch). Both run on the pinned mujoco 3.3.7.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from typing import Any
 
-from mocapkit.doctor import ANTMAZE_ENV, KITCHEN_TASKS, import_gymnasium_robotics
 from mocapkit.errors import UsageError
 
 FAMILIES = ("antmaze", "kitchen")
+KITCHEN_ENV = "FrankaKitchen-v1"
+KITCHEN_TASKS = ("microwave", "kettle", "bottom burner", "light switch")
+"""D4RL's "mixed" Kitchen tasks."""
+ANTMAZE_ENV = "AntMaze_Medium_Diverse_GR-v4"
+"""The AntMaze environment of D4RL's antmaze-medium-diverse data."""
+
+
+def import_gymnasium_robotics():
+    """`gymnasium` with gymnasium-robotics' environments registered (quietly: its import prints
+    a notice about Adroit on stderr)."""
+    import gymnasium as gym
+
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        import gymnasium_robotics
+    gym.register_envs(gymnasium_robotics)
+    return gym
 
 
 def env_family(env_id: str) -> str:

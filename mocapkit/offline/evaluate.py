@@ -27,7 +27,7 @@ from mocapkit.offline.rollout import (
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.offline.training import open_offline
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train import provenance as prov
+from mocapkit import provenance as prov
 
 if TYPE_CHECKING:
     from mocapkit.train.trainers import TrainedModel

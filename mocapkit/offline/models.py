@@ -1,7 +1,7 @@
 """The jointly trained encoder + behaviour-cloning policy of the offline experiments (C.6).
 
 The encoder q(z | s_{t+1..t+5}) maps the next F = 5 observations (the ``observation`` field
-only, normalised with the dataset statistics, flattened) to a diagonal Gaussian latent (8-d
+only, normalized with the dataset statistics, flattened) to a diagonal Gaussian latent (8-d
 AntMaze, 10-d Kitchen) through a 2 x 256 MLP. The policy pi(s, tanh z) is a 4 x 256 ReLU MLP
 over the current observation (Kitchen: the current and last 3, stacked) and the squashed latent,
 with D2RL skip connections (every hidden layer after the first also sees the input); it outputs
@@ -28,16 +28,13 @@ import torch
 from torch import Tensor, nn
 
 from mocapkit.errors import UsageError
+from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.models.losses import gaussian_kl
 from mocapkit.offline.steps import ACTION_FEATURE, OBSERVATION_FEATURE
 from mocapkit.shards.dataset import Dataset
 from mocapkit.train.config import TrainConfig, register_config, replace_config
 
 _LOG_STD_RANGE = (-10.0, 2.0)
-# Observation std floor (environment units: m, rad, m/s, rad/s). Elements that barely move in
-# the data (an untouched Kitchen object: std ~1e-6 from sensor noise) would otherwise be scaled
-# up 1e6-fold and swamp the policy when an evaluation episode moves them.
-MIN_OBSERVATION_STD = 1e-2
 
 
 @dataclass
@@ -133,9 +130,9 @@ class SkipMLP(nn.Module):
 class OfflineBC(nn.Module):
     """Encoder q(z | next F observations) and policy pi(a | last H observations, tanh z).
 
-    Takes raw observations (float32, (..., D)) and normalises them with the buffers
+    Takes raw observations (float32, (..., D)) and normalizes them with the buffers
     ``observation_mean`` / ``observation_std`` (dataset statistics, in the state dict), so a
-    checkpoint carries its normalisation. No dropout or batch norm: train and eval mode agree.
+    checkpoint carries its normalization. No dropout or batch norm: train and eval mode agree.
     """
 
     def __init__(self, config: BCModelConfig):
@@ -153,25 +150,25 @@ class OfflineBC(nn.Module):
                               config.hidden, config.layers)
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
-        """Observation mean and std (D,); std is floored at `MIN_OBSERVATION_STD`."""
+        """Observation mean and std (D,); std is floored at `OBSERVATION_STD_FLOOR`."""
         self.observation_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-        self.observation_std.copy_(torch.as_tensor(np.maximum(std, MIN_OBSERVATION_STD),
+        self.observation_std.copy_(torch.as_tensor(floored_std(std, OBSERVATION_STD_FLOOR),
                                                    dtype=torch.float32))
 
-    def _normalise(self, observations: Tensor) -> Tensor:
+    def _normalize(self, observations: Tensor) -> Tensor:
         return (observations - self.observation_mean) / self.observation_std
 
     def encode(self, future_observations: Tensor) -> tuple[Tensor, Tensor]:
         """(B, F, D) raw next observations -> posterior (mean, std), each (B, latent_dim),
         pre-tanh. Deterministic; the latent of a step is tanh(mean)."""
-        flat = self._normalise(future_observations).flatten(-2)
+        flat = self._normalize(future_observations).flatten(-2)
         mean, log_std = self.encoder(flat).chunk(2, -1)
         return mean, log_std.clamp(*_LOG_STD_RANGE).exp()
 
     def act(self, observation_stack: Tensor, latent: Tensor) -> Tensor:
         """(B, H, D) raw observations (oldest first, current last) and (B, Z) latents in tanh
         space (-1, 1) -> (B, A) actions."""
-        flat = self._normalise(observation_stack).flatten(-2)
+        flat = self._normalize(observation_stack).flatten(-2)
         return self.policy(torch.cat([flat, latent], -1))
 
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -187,7 +184,7 @@ class OfflineBC(nn.Module):
 
 
 def build_bc_model(config: BCTrainConfig, dataset: Dataset) -> OfflineBC:
-    """An `OfflineBC` for ``dataset`` (dims resolved from it), normalised with its
+    """An `OfflineBC` for ``dataset`` (dims resolved from it), normalized with its
     ``observation`` statistics, initialised from ``config.seed`` (global RNG untouched)."""
     config = resolve_bc_config(config, dataset)
     with torch.random.fork_rng(devices=[]):

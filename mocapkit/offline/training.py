@@ -20,7 +20,7 @@ from mocapkit.outputs import writes
 from mocapkit.offline.models import BCTrainConfig, action_errors, build_bc_model, resolve_bc_config
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train import provenance as prov
+from mocapkit import provenance as prov
 from mocapkit.train.distributed import DistContext, setup_distributed
 from mocapkit.train.loop import prepare_run, train_loop
 from mocapkit.train.run_dir import RunDir

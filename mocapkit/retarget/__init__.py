@@ -1,1 +1,2 @@
-"""Retargeting source skeletons to V2020 hinge angles, ground placement, retarget reports."""
+"""Retargeting source skeletons to V2020 hinge angles, with retarget reports (ground placement
+is `mocapkit.kinematics.ground`)."""

@@ -48,7 +48,7 @@ class ObservationLayout:
 
 class D2RLMLP(nn.Module):
     """LayerNorm(x) -> ``layers`` ELU layers of ``hidden`` units, each after the first also fed
-    the normalised input x (D2RL), -> a linear output of ``output_size``."""
+    the normalized input x (D2RL), -> a linear output of ``output_size``."""
 
     def __init__(self, input_size: int, hidden: int, layers: int, output_size: int):
         super().__init__()

@@ -25,10 +25,10 @@ import numpy as np
 
 from mocapkit.clip import Clip
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.features import DM_CONTROL_FEATURES
+from mocapkit.kinematics.motion_arrays import DM_CONTROL_ARRAYS
 
 CMU_2020_MODEL_ID = 4  # dm_control.locomotion.mocap.mocap_pb2.Walker.CMU_2020
-DM_CONTROL_FEATURE_NAMES = tuple(spec.name for spec in DM_CONTROL_FEATURES)
+DM_CONTROL_FEATURE_NAMES = tuple(spec.name for spec in DM_CONTROL_ARRAYS)
 _CHUNK_BYTES = 256 * 1024
 
 

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocapkit.clip import FeatureSpec
+from mocapkit.normalization import VAE_FEATURE_STD_FLOOR, floored_std
 
 HIST_BINS = 64
-STD_FLOOR = 1e-3
-"""Lower bound of standard deviations used to normalise, so constant dimensions stay finite."""
+"""Lower bound of standard deviations used to normalize, so constant dimensions stay finite."""
 
 
 @dataclass
@@ -97,9 +97,10 @@ class FeatureStats:
         var = self.sum_sq / max(self.count, 1) - np.square(self.mean)
         return np.sqrt(np.maximum(var, 0.0))
 
-    def normalisation(self, floor: float = STD_FLOOR) -> tuple[np.ndarray, np.ndarray]:
-        """float32 ``(mean, std)`` per element for ``(x - mean) / std``, std floored."""
-        return self.mean.astype(np.float32), np.maximum(self.std, floor).astype(np.float32)
+    def normalization(self, floor: float = VAE_FEATURE_STD_FLOOR) -> tuple[np.ndarray, np.ndarray]:
+        """float32 ``(mean, std)`` per element for ``(x - mean) / std``, std floored
+        (`mocapkit.normalization`)."""
+        return self.mean.astype(np.float32), floored_std(self.std, floor).astype(np.float32)
 
     def quantile(self, q: float) -> np.ndarray:
         """(D,) approximate q-quantile from the histogram (linear within a bin; under/overflow

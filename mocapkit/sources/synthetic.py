@@ -21,8 +21,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mocapkit.clip import Clip
-from mocapkit.kinematics import features, v2020
-from mocapkit.retarget import ground
+from mocapkit.kinematics import motion_arrays, v2020
+from mocapkit.kinematics import ground
 
 
 def synthetic_qpos(num_frames: int, dt: float = v2020.CONTROL_TIMESTEP, seed: int = 0,
@@ -50,15 +50,15 @@ def synthetic_qpos(num_frames: int, dt: float = v2020.CONTROL_TIMESTEP, seed: in
     if heading or turn_rate:
         rest = Rotation.from_quat(qpos[:, 3:7], scalar_first=True)
         qpos[:, 3:7] = (Rotation.from_euler("z", yaw[:, None]) * rest).as_quat(scalar_first=True)
-    qpos[:, 2] -= ground.foot_points(features.body_kinematics(model, qpos))[..., 2].min(axis=1)
+    qpos[:, 2] -= ground.foot_points(motion_arrays.body_kinematics(model, qpos))[..., 2].min(axis=1)
     return qpos
 
 
 def synthetic_clip(clip_id: str, num_frames: int, seed: int = 0,
                    dt: float = v2020.CONTROL_TIMESTEP, dtype: str = "float64",
                    **motion) -> Clip:
-    """A `Clip` with every `features.MOTION_FEATURES` array of `synthetic_qpos` (``dtype``)."""
-    arrays = features.compute_features(synthetic_qpos(num_frames, dt, seed, **motion), dt)
+    """A `Clip` with every `motion_arrays.MOTION_ARRAYS` array of `synthetic_qpos` (``dtype``)."""
+    arrays = motion_arrays.motion_arrays(synthetic_qpos(num_frames, dt, seed, **motion), dt)
     return Clip(clip_id, dt, {name: value.astype(dtype) for name, value in arrays.items()},
                 source={"path": f"synthetic/{clip_id}", "sha256": "", "format": "synthetic",
                         "seed": seed, "frames": num_frames},

@@ -33,7 +33,7 @@ from mocapkit import threads
 from mocapkit.errors import MocapkitError
 from mocapkit.interrupts import raise_if_pending
 from mocapkit.progress import Progress
-from mocapkit.train import provenance as prov
+from mocapkit import provenance as prov
 from mocapkit.train.config import TrainConfig, config_to_dict
 from mocapkit.train.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier
 from mocapkit.train.run_dir import (

@@ -16,7 +16,7 @@ from typing import Callable
 
 import torch
 
-from mocapkit.kinematics.motion_features import NUM_FEATURES
+from mocapkit.kinematics.vae_features import NUM_VAE_FEATURES
 from mocapkit.models.prior import LatentPrior, PriorConfig
 from mocapkit.models.vae import MotionVAE, VAEConfig
 
@@ -49,7 +49,7 @@ def vae_throughput(device: torch.device, batch_size: int = 128, window: int = 25
                    repeats: int = 3) -> dict[str, float]:
     torch.manual_seed(0)
     model = MotionVAE(VAEConfig()).to(device)
-    features = 0.3 * torch.randn(batch_size, window, NUM_FEATURES, device=device)
+    features = 0.3 * torch.randn(batch_size, window, NUM_VAE_FEATURES, device=device)
     batch = {"vae_features": features, "mask": torch.ones(batch_size, window, dtype=torch.bool,
                                                        device=device)}
     full = _seconds_per_call(_optimiser_step(model, lambda: model.loss(batch)["loss"]),

@@ -2,7 +2,7 @@
 trained model back from its run directory.
 
 Dataset items (batched by `sampling.collate_items`; ``MotionWindows`` batches come as is):
-  VAE windows:   {"vae_features": (window, 66) float32 normalised, "mask": (window,) bool}
+  VAE windows:   {"vae_features": (window, 66) float32 normalized, "mask": (window,) bool}
                  (= `MotionWindows(path, ["vae_features"], window)` items)
   prior windows: {"mean": (seq_len + 1, D) float32 pre-tanh posterior means, "std": same shape,
                   "mask": (seq_len + 1,) bool} (`MotionWindows(..., normalize=False)` over a
@@ -40,7 +40,7 @@ def train_vae(config: VAETrainConfig, train_windows: Dataset, out: str | Path, *
               provenance: dict[str, str] | None = None, resume: bool = False,
               progress: bool = True, ctx: DistContext | None = None) -> dict[str, float]:
     """Train the motion VAE; RUN/metrics.json gets ``train_mpjpe_cm`` / ``val_mpjpe_cm`` and the
-    validation root-orientation and joint-angle errors, on whole clips ((T, 66) normalised
+    validation root-orientation and joint-angle errors, on whole clips ((T, 66) normalized
     features) encoded and decoded at once. Returns the metrics (rank 0; {} elsewhere)."""
     validate = (lambda m: {"mpjpe_cm": reconstruction_metrics(m, val_clips)["mpjpe_cm"]}
                 ) if val_clips else None

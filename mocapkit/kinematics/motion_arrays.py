@@ -1,6 +1,6 @@
 """Kinematic features of V2020 clips, computed with MuJoCo: dm_control's reference feature set.
 
-`compute_features(qpos, dt)` returns, for a (T, 63) qpos trajectory, exactly the arrays that
+`motion_arrays(qpos, dt)` returns, for a (T, 63) qpos trajectory, exactly the arrays that
 dm_control's `reference_pose.utils.get_features(physics, walker)` returns frame by frame
 (time-major, float64), plus ``qpos`` (T, 63) and ``qvel`` (T, 62). Velocities are central
 finite differences of qpos through `mujoco.mj_differentiatePos` (one-sided at the two ends), so
@@ -35,7 +35,7 @@ from mocapkit.kinematics import v2020
 
 _PI = float(np.pi)
 
-DM_CONTROL_FEATURES: tuple[FeatureSpec, ...] = (
+DM_CONTROL_ARRAYS: tuple[FeatureSpec, ...] = (
     FeatureSpec("position", (3,), "m", "root position, world frame", hist_range=(-10.0, 10.0)),
     FeatureSpec("quaternion", (4,), "wxyz", "root orientation, world frame",
                 hist_range=(-1.0, 1.0)),
@@ -63,17 +63,17 @@ VAE_FEATURES_SPEC = FeatureSpec(
     "vae_features", (66,), "m/s|rad/s|m|-|rad",
     "heading-invariant pose (VAE input): root velocity in the heading frame (2), yaw rate (1), "
     "root height (1), heading-free root orientation 6-D (6), hinge angles (56); layout and "
-    "inverse in mocapkit.kinematics.motion_features", hist_range=(-10.0, 10.0))
-"""`motion_features.motion_features` of a clip, one row per frame."""
+    "inverse in mocapkit.kinematics.vae_features", hist_range=(-10.0, 10.0))
+"""`vae_features.vae_features` of a clip, one row per frame."""
 
-MOTION_FEATURES: tuple[FeatureSpec, ...] = (
+MOTION_ARRAYS: tuple[FeatureSpec, ...] = (
     FeatureSpec("qpos", (63,), "m|wxyz|rad",
                 "MuJoCo qpos: root position (3), root quaternion (4), 56 hinges",
                 hist_range=(-10.0, 10.0)),
     FeatureSpec("qvel", (62,), "m/s|rad/s",
                 "MuJoCo qvel: root linear (world), root angular (root frame), 56 hinges",
                 hist_range=(-40.0, 40.0)),
-) + DM_CONTROL_FEATURES + (VAE_FEATURES_SPEC,)
+) + DM_CONTROL_ARRAYS + (VAE_FEATURES_SPEC,)
 """Every per-frame array of a `motion` clip, in manifest order."""
 
 
@@ -163,13 +163,13 @@ def body_kinematics(model: mujoco.MjModel, qpos: np.ndarray) -> BodyKinematics:
     return BodyKinematics(model, xpos, xquat, xipos)
 
 
-def compute_features(qpos: np.ndarray, dt: float, model: mujoco.MjModel | None = None,
+def motion_arrays(qpos: np.ndarray, dt: float, model: mujoco.MjModel | None = None,
                      qvel: np.ndarray | None = None,
                      kinematics: BodyKinematics | None = None) -> dict[str, np.ndarray]:
-    """All `MOTION_FEATURES` of a clip as float64 time-major arrays.
+    """All `MOTION_ARRAYS` of a clip as float64 time-major arrays.
 
     Args:
-      qpos: (T, 63) V2020 positions (root quaternion normalised, wxyz).
+      qpos: (T, 63) V2020 positions (root quaternion normalized, wxyz).
       dt: frame step in seconds (for the finite-difference velocities).
       model: a V2020 model (default: the process-wide shared one).
       qvel: (T, 62) velocities to use instead of finite differences.
@@ -193,7 +193,7 @@ def compute_features(qpos: np.ndarray, dt: float, model: mujoco.MjModel | None =
     appendages = np.einsum("tbi,tij->tbj", xpos[:, index.appendage_bodies] - root_pos[:, None],
                            root_mat)
     num_frames = len(qpos)
-    from mocapkit.kinematics.motion_features import motion_features  # imports torch
+    from mocapkit.kinematics.vae_features import vae_features  # imports torch
 
     return {
         "qpos": qpos,
@@ -209,5 +209,5 @@ def compute_features(qpos: np.ndarray, dt: float, model: mujoco.MjModel | None =
         "velocity": qvel[:, 0:3].copy(),
         "angular_velocity": qvel[:, 3:6].copy(),
         "joints_velocity": qvel[:, 6:].copy(),
-        "vae_features": motion_features(qpos, dt),
+        "vae_features": vae_features(qpos, dt),
     }

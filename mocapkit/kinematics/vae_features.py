@@ -10,7 +10,7 @@ the heading frame. All are invariant to rotating a clip about the vertical axis 
 on the floor; world XY and yaw come back by integrating from a start pose (`integrate_root`),
 inside the VAE's forward-kinematics loss exactly as here.
 
-Layout (``NUM_FEATURES`` = 66 per frame, float; ``FEATURE_SLICES`` / ``FEATURE_NAMES``):
+Layout (``NUM_VAE_FEATURES`` = 66 per frame, float; ``FEATURE_SLICES`` / ``FEATURE_NAMES``):
 
   index   name                     units   meaning
   0:2     root_velocity_heading    m/s     (p[t+1] - p[t])_xy / dt rotated by -yaw[t]: x forward
@@ -28,7 +28,7 @@ defined for every pose but a 180-degree swing (upside down); the inverse is exac
 
 Inverse: given the start XY (m) and yaw (rad) of the first frame, yaw[t] = yaw0 + dt sum_{k<t}
 yaw_rate[k] and xy[t] = xy0 + dt sum_{k<t} Rz(yaw[k]) v[k]; root rotation Rz(yaw[t]) T[t] with
-T from the 6-D part (Gram-Schmidt). ``features_to_qpos(motion_features(qpos, dt), dt, xy0, yaw0)``
+T from the 6-D part (Gram-Schmidt). ``vae_features_to_qpos(vae_features(qpos, dt), dt, xy0, yaw0)``
 equals qpos (root quaternion up to sign).
 """
 
@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from mocapkit.kinematics import v2020
-from mocapkit.shards.stats import STD_FLOOR
+from mocapkit.normalization import VAE_FEATURE_STD_FLOOR, floored_std
 from mocapkit.kinematics.torch_fk import (
     matrix_to_quaternion, matrix_to_rotation_6d, quat_conj, quat_mul, quat_yaw, quat_z,
     quaternion_to_matrix, rotation_6d_to_matrix,
@@ -52,7 +52,7 @@ FEATURE_SLICES: dict[str, slice] = {
     "root_orientation_6d": slice(4, 10),
     "joints": slice(10, 10 + v2020.NUM_JOINTS),
 }
-NUM_FEATURES = 10 + v2020.NUM_JOINTS
+NUM_VAE_FEATURES = 10 + v2020.NUM_JOINTS
 FEATURE_NAMES: tuple[str, ...] = (
     ("root_velocity_forward", "root_velocity_left", "yaw_rate", "root_height")
     + tuple(f"root_orientation_6d_{i}" for i in range(6)) + v2020.JOINT_NAMES
@@ -86,7 +86,7 @@ def _rotate_xy(xy: Tensor, angle: Tensor) -> Tensor:
     return torch.stack((c * x - s * y, s * x + c * y), dim=-1)
 
 
-def motion_features(qpos: np.ndarray, dt: float) -> np.ndarray:
+def vae_features(qpos: np.ndarray, dt: float) -> np.ndarray:
     """(T, 66) float64 VAE features (layout above) from (T, 63) V2020 qpos at step dt (s)."""
     qpos = np.ascontiguousarray(qpos, dtype=np.float64)  # torch takes no negative strides
     if qpos.ndim != 2 or qpos.shape[1] != v2020.NQ:
@@ -106,10 +106,10 @@ def motion_features(qpos: np.ndarray, dt: float) -> np.ndarray:
 def integrate_root(features: Tensor, dt: float, start_xy: Tensor | None = None,
                    start_yaw: Tensor | None = None, mask: Tensor | None = None
                    ) -> tuple[Tensor, Tensor, Tensor]:
-    """Differentiable inverse of `motion_features` in torch.
+    """Differentiable inverse of `vae_features` in torch.
 
     Args:
-      features: (..., T, 66) un-normalised features.
+      features: (..., T, 66) un-normalized features.
       dt: frame step (s).
       start_xy: (..., 2) m, world XY of frame 0 (default 0).
       start_yaw: (...,) rad, yaw of frame 0 (default 0).
@@ -141,7 +141,7 @@ def _exclusive_cumsum(x: Tensor, dim: int) -> Tensor:
     return torch.cumsum(x, dim=dim) - x
 
 
-def features_to_qpos(features: np.ndarray, dt: float, start_xy=(0.0, 0.0),
+def vae_features_to_qpos(features: np.ndarray, dt: float, start_xy=(0.0, 0.0),
                      start_yaw: float = 0.0) -> np.ndarray:
     """(T, 66) features -> (T, 63) float64 qpos, integrating from the given start XY (m) and
     yaw (rad); the root quaternion has w >= 0 where the yaw allows (qz(yaw) times w >= 0)."""
@@ -153,14 +153,14 @@ def features_to_qpos(features: np.ndarray, dt: float, start_xy=(0.0, 0.0),
 
 def start_pose(qpos: np.ndarray) -> tuple[np.ndarray, float]:
     """World XY (2,) m and yaw (rad) of the first frame of (T, 63) qpos: the integration start
-    that makes `features_to_qpos` reproduce the clip in place."""
+    that makes `vae_features_to_qpos` reproduce the clip in place."""
     q = torch.as_tensor(np.asarray(qpos[0], dtype=np.float64))
     yaw, _ = _heading_split(q[3:7])
     return q[0:2].numpy().copy(), float(yaw)
 
 
 def feature_statistics(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dimension mean and standard deviation (floored at `STD_FLOOR`) of (N, 66) features;
-    the normalisation is (features - mean) / std."""
+    """Per-dimension mean and standard deviation (floored at `VAE_FEATURE_STD_FLOOR`) of (N, 66)
+    features; the normalization is (features - mean) / std."""
     features = np.asarray(features, dtype=np.float64)
-    return features.mean(0), np.maximum(features.std(0), STD_FLOOR)
+    return features.mean(0), floored_std(features.std(0), VAE_FEATURE_STD_FLOOR)

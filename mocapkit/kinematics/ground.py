@@ -21,7 +21,7 @@ import numpy as np
 
 from mocapkit.kinematics import quaternions as quat
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.features import BodyKinematics, body_kinematics, rotation_matrices
+from mocapkit.kinematics.motion_arrays import BodyKinematics, body_kinematics, rotation_matrices
 
 CONTACT_HEIGHT_M = 0.05
 CONTACT_SPEED_M_S = 0.35

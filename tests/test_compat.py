@@ -1,0 +1,69 @@
+"""Runs and datasets written by earlier mocapkit (tests/data/legacy/, made by make_legacy.py at
+commit dba59aa) still load, and compute what that code computed."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mocapkit.shards.dataset import Dataset
+from mocapkit.shards.validate import validate
+from mocapkit.train.runs import load_run
+
+LEGACY = Path(__file__).parent / "data" / "legacy"
+
+
+@pytest.fixture(scope="module")
+def expected() -> dict[str, np.ndarray]:
+    return dict(np.load(LEGACY / "expected.npz"))
+
+
+@pytest.fixture
+def legacy(tmp_path) -> Path:
+    """A copy (loading may not write into the repository)."""
+    copy = tmp_path / "legacy"
+    shutil.copytree(LEGACY, copy)
+    return copy
+
+
+def test_an_old_latent_dataset_opens_and_validates(legacy):
+    dataset = Dataset.open(legacy / "latents")
+    assert dataset.kind == "latent" and dataset.clip_ids == ["CMU_001_01"]
+    clip = dataset.read_clip("CMU_001_01")
+    assert clip.arrays["latent"].shape == (40, 4)
+    np.testing.assert_array_equal(clip.arrays["latent"], np.tanh(clip.arrays["mean"]))
+    assert validate(legacy / "latents").ok
+
+
+def test_old_vae_and_prior_runs_load_and_compute_the_same(legacy, expected):
+    vae = load_run(legacy / "vae").model
+    features = torch.from_numpy(expected["vae_features"])
+    with torch.no_grad():
+        mean, std = vae.encode((features - vae.feature_mean) / vae.feature_std)
+    np.testing.assert_allclose(mean.numpy(), expected["vae_mean"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(std.numpy(), expected["vae_std"], rtol=1e-6, atol=1e-6)
+    prior = load_run(legacy / "prior").model
+    latents = torch.from_numpy(expected["prior_latents"])
+    with torch.no_grad():
+        nll = prior.nll_per_dim(torch.atanh(latents.clamp(-0.99, 0.99)))
+    np.testing.assert_allclose(nll.numpy(), expected["prior_nll"], rtol=1e-5, atol=1e-6)
+
+
+def test_an_old_bc_run_loads_and_acts_the_same(legacy, expected):
+    bc = load_run(legacy / "bc").model
+    with torch.no_grad():
+        mean, _ = bc.encode(torch.from_numpy(expected["bc_future"]))
+        action = bc.act(torch.from_numpy(expected["bc_history"]), torch.tanh(mean))
+    np.testing.assert_allclose(mean.numpy(), expected["bc_latent_mean"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(action.numpy(), expected["bc_action"], rtol=1e-6, atol=1e-6)
+
+
+def test_an_old_lowlevel_run_loads_and_acts_the_same(legacy, expected):
+    policy = load_run(legacy / "lowlevel")
+    with torch.no_grad():
+        mean = policy.network(torch.from_numpy(expected["lowlevel_vector"])).mean
+    np.testing.assert_allclose(mean.numpy(), expected["lowlevel_mean"], rtol=1e-6, atol=1e-6)
