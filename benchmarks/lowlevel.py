@@ -28,12 +28,12 @@ import torch
 from mocapkit.clip import Clip
 from mocapkit.envs.references import REFERENCE_FEATURES
 from mocapkit.envs.tracking import TrackingEnv
-from mocapkit.rl.lowlevel import LowLevelTrainConfig, fit_lowlevel
+from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel
 from mocapkit.shards.dataset import Dataset
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.distributed import DistContext, resolve_device
-from mocapkit.train.loop import prepare_run
 from mocapkit.train.run_dir import RunDir
+from mocapkit.train.trainer import prepare_run
 
 LATENT_DIM = 32
 
@@ -65,8 +65,8 @@ def training_figures(clips: list[Clip], latents: list[np.ndarray], config: LowLe
     with tempfile.TemporaryDirectory() as workdir:
         run = RunDir(Path(workdir) / "run")
         ctx = DistContext(device=resolve_device(config.device))
-        prepare_run(run, config, False, ctx)
-        fit_lowlevel(config, clips, latents, run, ctx, progress=False)
+        config = prepare_run(run, config, False, ctx)
+        fit_lowlevel(config, LowLevelData(clips, latents), run, ctx)
         with open(run.log_path, newline="") as handle:
             rows = [r for r in csv.DictReader(handle) if int(r["step"]) > warmup]
     mean = {name: float(np.mean([float(r[name]) for r in rows]))

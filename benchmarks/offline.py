@@ -34,18 +34,18 @@ DATASET_ID = "bench/antmaze-random-v0"
 
 
 def bc_rate(dataset_path: Path, device: str, steps: int, work: Path) -> float:
-    """Training steps/s of `mocapkit train bc` (`mocapkit.offline.training.train_bc`: the
+    """Training steps/s of `mocapkit train bc` (`mocapkit.pipelines.offline.train_bc_stage`: the
     AntMaze config, batch 256, the shared loop with its DataLoader batches, logging and
     checkpoints) on ``device``, from the loop's own log.csv rates; the first logged interval
     (warm-up) is left out."""
     from mocapkit.offline.models import bc_config
-    from mocapkit.offline.training import train_bc
+    from mocapkit.pipelines.offline import train_bc_stage
 
     interval = max(1, steps // 5)
     run = work / f"bc-{device}"
     config = bc_config("antmaze", steps=interval * 6, log_every=interval, device=device,
                        checkpoint_every=10 ** 9)
-    train_bc(config, dataset_path, run, progress=False)
+    train_bc_stage(config, dataset_path, run)
     with open(run / "log.csv", newline="") as handle:
         rates = [float(row["steps_per_s"]) for row in csv.DictReader(handle)][1:]
     return len(rates) * interval / sum(interval / rate for rate in rates)
@@ -62,6 +62,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+        os.environ["MOCAPKIT_THREADS"] = str(args.threads)  # the trainers' thread rule
 
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")

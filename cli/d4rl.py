@@ -46,12 +46,12 @@ def collect(
 
     Example: mocapkit d4rl collect FrankaKitchen-v1 -n 10 -T 280 --dataset-id local/kitchen-v0
     """
-    from mocapkit.offline.minari_io import collect as run_collect
+    from mocapkit.pipelines.offline import collect_episodes
 
     with progress_bar("collecting", "episodes") as progress:
-        folder = run_collect(env_id, episodes, max_steps, dataset_id, policy=policy, seed=seed,
-                             progress=progress, prior=str(prior) if prior else None,
-                             temperature=temperature)
+        folder = collect_episodes(env_id, episodes, max_steps, dataset_id, policy=policy,
+                                  prior=str(prior) if prior else None, seed=seed,
+                                  progress=progress, temperature=temperature)
     console.print(f"collected {episodes} episodes of {env_id} -> Minari dataset {dataset_id} "
                   f"({folder})", highlight=False)
 
@@ -112,7 +112,6 @@ def train_bc(
     """
     from mocapkit.offline.models import BCTrainConfig, bc_config
     from mocapkit.offline.training import dataset_env_family, open_offline
-    from mocapkit.offline.training import train_bc as run_train_bc
     from mocapkit.train.config import replace_config
     from mocapkit.train.run_dir import RunDir
 
@@ -133,7 +132,9 @@ def train_bc(
                             device=device, val_clips=val_clips, checkpoint_every=checkpoint_every,
                             eval_every=eval_every, log_every=log_every, num_workers=workers,
                             threads=threads)
-    train_cli.run_trainer(lambda ctx: run_train_bc(config, data, run, resume=resumed, ctx=ctx),
+    from mocapkit.pipelines.offline import train_bc_stage
+
+    train_cli.run_trainer(lambda ctx: train_bc_stage(config, data, run, resume=resumed, ctx=ctx),
                           run, config.device)
 
 
@@ -165,10 +166,11 @@ def eval_(
     """
     from rich.table import Table
 
-    from mocapkit.offline.evaluate import EVAL_NAME, evaluate
+    from mocapkit.offline.evaluate import EVAL_NAME
+    from mocapkit.pipelines.offline import evaluate_policy
     from mocapkit.train.distributed import resolve_device
 
-    report = evaluate(policy, prior, episodes=episodes, seed=seed, data=data,
+    report = evaluate_policy(policy, prior, episodes=episodes, seed=seed, data=data,
                       max_steps=max_steps, temperature=temperature,
                       device=str(resolve_device(device)),
                       progress=lambda name: console.print(f"rolling out: {name} latents",

@@ -52,7 +52,7 @@ def train_lowlevel(
     CPU, nccl on CUDA). log.csv reports env samples/s (samples_per_s) and where an update's
     time goes (stepping_s, inference_s, update_s). metrics.json gets eval_reward_per_step and
     eval_episode_length from every clip's first frame, and the same for zero actions
-    (zero_action_*). The trained policy loads with ``mocapkit.rl.load_policy(RUN)``.
+    (zero_action_*). The trained policy loads with ``mocapkit.runs.load_run(RUN)``.
 
     Example: mocapkit train lowlevel --data data/v2020 --latents data/latents --out runs/lowlevel
     """

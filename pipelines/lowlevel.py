@@ -3,7 +3,7 @@
 ``train_lowlevel_stage(data, latents, out, config)`` checks that the latents encode the dataset
 (`mocapkit.data.latents.check_encodes`, else `ProvenanceError`), reads every clip's reference
 features (float64, the dm_control layer) and its ``latent`` feature, and trains
-(`mocapkit.rl.lowlevel.train_lowlevel`). Checkpoints record the dataset's and the latents'
+(`mocapkit.rl.lowlevel.fit_lowlevel`). Checkpoints record the dataset's and the latents'
 manifest hashes and the encoder checkpoint's; a resume with other inputs is refused.
 """
 
@@ -20,16 +20,16 @@ from mocapkit.envs.references import REFERENCE_FEATURES
 from mocapkit.errors import UsageError
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
-from mocapkit.rl.lowlevel import LowLevelTrainConfig, train_lowlevel
+from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel
 from mocapkit import provenance
 from mocapkit.train.distributed import DistContext
+from mocapkit.train.trainer import train
 
 
 @writes("out")
 def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, out: str | Path,
                          config: LowLevelTrainConfig, resume: bool = False, *,
-                         progress: bool = True, ctx: DistContext | None = None
-                         ) -> dict[str, Any]:
+                         ctx: DistContext | None = None) -> dict[str, Any]:
     """Train the low-level policy on ``data`` (a `motion` dataset) with ``latents`` (its
     `latent` dataset; optional for ``config.policy == "comic"``). With ``resume``, missing
     paths come from the run's config. Returns RUN/metrics.json's figures (rank 0; {} on other
@@ -56,5 +56,5 @@ def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, ou
         record.update(provenance_of_latents(latent_set))
     config = dataclasses.replace(config, data=str(data_path),
                                  latents=None if latents_path is None else str(latents_path))
-    return train_lowlevel(config, clips, clip_latents, out, provenance=record, resume=resume,
-                          progress=progress, ctx=ctx)
+    return train(fit_lowlevel, config, LowLevelData(clips, clip_latents, record), out,
+                 resume=resume, ctx=ctx)

@@ -24,9 +24,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from mocapkit import provenance as prov
+from mocapkit.errors import UsageError
 from mocapkit.fileio import sha256_file
-from mocapkit.outputs import writes
 from mocapkit.offline.models import BCTrainConfig, bc_config, resolve_bc_config
+from mocapkit.offline.training import check_env, fit_bc, open_offline
+from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import (
     default_prior_config, encode_stage, train_prior_stage,
 )
@@ -34,10 +37,12 @@ from mocapkit.pipelines.runner import (
     Stage, StageOutcome, remove_output, resumable_run, run_stages, with_path,
 )
 from mocapkit.shards.dataset import Dataset
+from mocapkit.runs import load_run
 from mocapkit.shards.manifest import manifest_sha256
-from mocapkit import provenance as prov
 from mocapkit.train.config import PriorTrainConfig, config_to_dict, replace_config
+from mocapkit.train.distributed import DistContext
 from mocapkit.train.run_dir import RunDir
+from mocapkit.train.trainer import train
 
 
 @dataclass
@@ -99,11 +104,9 @@ def stages(config: OfflinePipelineConfig) -> list[Stage]:
         return {"config": config_to_dict(config.bc_config()), "data": manifest_sha256(data)}
 
     def run_bc() -> dict[str, str]:
-        from mocapkit.offline.training import train_bc
-
         train_config = config.bc_config()
         resume = resumable_run(bc, train_config, manifest_sha256(data), resolve=_resolved_bc(data))
-        train_bc(train_config, data, bc, resume=resume)
+        train_bc_stage(train_config, data, bc, resume=resume)
         return {"run": str(bc)}
 
     def encode_key() -> dict:
@@ -136,6 +139,54 @@ def run(config: OfflinePipelineConfig, selected: Sequence[str] | None = None,
         log: Callable[[str], None] = print) -> list[StageOutcome]:
     """Run (or continue) the pipeline in ``config.out``; ``selected`` limits it to some stages."""
     return run_stages(Path(config.out), stages(config), selected, log=log)
+
+
+# -- the stages as commands ----------------------------------------------------------------------
+@writes("out")
+def train_bc_stage(config: BCTrainConfig, data: str | Path | None, out: str | Path,
+                   resume: bool = False, *, ctx: DistContext | None = None) -> dict[str, Any]:
+    """`train bc`: the encoder + BC on the offline dataset ``data`` (None with ``resume``: the
+    dataset recorded in RUN/config.json) into the run ``out``. The resolved config records the
+    dataset's dims and absolute path (what ``d4rl eval`` re-enacts). Returns the metrics."""
+    if data is None:
+        data = RunDir(out).read_config(BCTrainConfig).data if resume else None
+        if data is None:
+            raise UsageError("--data is required (only --resume reads it from RUN/config.json)")
+    dataset = open_offline(data)
+    check_env(config, dataset)
+    config = dataclasses.replace(resolve_bc_config(config, dataset),
+                                 data=str(Path(dataset.root).resolve()))
+    return train(fit_bc, config, dataset, out, resume=resume, ctx=ctx)
+
+
+@writes("policy_run")
+def evaluate_policy(policy_run: str | Path, prior_run: str | Path | None = None,
+                    device: str = "cpu", **settings: Any) -> dict[str, Any]:
+    """`d4rl eval`: load the ``train bc`` run (and the prior run) and roll them out
+    (`mocapkit.offline.evaluate.evaluate`, which writes RUN/eval.json)."""
+    from mocapkit.offline.evaluate import evaluate
+
+    policy = load_run(policy_run, device, expect="bc", flag="--policy ")
+    prior = None if prior_run is None else load_run(prior_run, device, expect="prior",
+                                                    flag="--prior ")
+    return evaluate(policy, prior, device=device, **settings)
+
+
+def collect_episodes(env_id: str, episodes: int, max_steps: int, dataset_id: str,
+                     policy: str = "random", prior: str | None = None, **settings: Any
+                     ) -> Path:
+    """`d4rl collect`: ``policy`` ``random`` or a ``train bc`` run (with an optional prior run)
+    recording a local Minari dataset (`mocapkit.offline.minari_io.collect`)."""
+    from mocapkit.offline.minari_io import POLICIES, collect
+
+    actor: Any = policy
+    if policy not in POLICIES:
+        actor = load_run(policy, expect="bc", flag="--policy ")
+    elif prior is not None:
+        raise UsageError("--prior needs --policy RUN (a train bc run)")
+    prior_run = None if prior is None else load_run(prior, expect="prior", flag="--prior ")
+    return collect(env_id, episodes, max_steps, dataset_id, policy=actor, prior=prior_run,
+                   **settings)
 
 
 # -- helpers ------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -28,20 +28,19 @@ import torch
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.data.windows import MotionWindows, Segment
 from mocapkit.errors import InputError, ProvenanceError, UsageError
-from mocapkit.fileio import is_occupied, read_json
+from mocapkit.fileio import is_occupied
 from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
 from mocapkit import provenance
+from mocapkit.runs import load_run, read_run_config, run_kind
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
-from mocapkit.train.distributed import DistContext, setup_distributed
-from mocapkit.train.run_dir import RunDir
+from mocapkit.train.distributed import DistContext
 from mocapkit.train.splits import split_frames
-
-if TYPE_CHECKING:
-    from mocapkit.train.trainers import TrainedModel
+from mocapkit.train.trainer import TrainedRun, train
+from mocapkit.train.trainers import PriorData, VAEData, fit_prior, fit_vae
 
 Progress = Callable[[int, int], None]
 
@@ -105,8 +104,7 @@ def _run_provenance_check(recorded: dict[str, str], actual: dict[str, str], what
 # -- train vae ----------------------------------------------------------------------------------
 @writes("out")
 def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainConfig,
-                    resume: bool = False, *, progress: bool = True,
-                    ctx: DistContext | None = None) -> dict[str, Any]:
+                    resume: bool = False, *, ctx: DistContext | None = None) -> dict[str, Any]:
     """Train the motion VAE on the train segments of ``data`` (``config.val_clips`` split).
 
     Windows of ``config.window`` frames (every frame an anchor, padded and masked at segment
@@ -130,25 +128,13 @@ def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainCo
         return [torch.from_numpy((x - mean) / std)
                 for x in segment_arrays(dataset, segments, VAE_FEATURES_KEY)]
 
-    from mocapkit.train.trainers import train_vae
-
-    return train_vae(config, windows, out, feature_mean=torch.from_numpy(mean),
-                     feature_std=torch.from_numpy(std), train_clips=normalized(train_segments),
-                     val_clips=normalized(val_segments),
-                     provenance={provenance.DATA_MANIFEST: dataset.manifest_sha256},
-                     resume=resume, progress=progress,
-                     ctx=ctx or setup_distributed(config.device))
+    data = VAEData(windows, torch.from_numpy(mean), torch.from_numpy(std),
+                   train_clips=normalized(train_segments), val_clips=normalized(val_segments),
+                   provenance={provenance.DATA_MANIFEST: dataset.manifest_sha256})
+    return train(fit_vae, config, data, out, resume=resume, ctx=ctx)
 
 
 # -- encode -------------------------------------------------------------------------------------
-def run_kind(run: str | Path) -> str:
-    """The ``kind`` of a run directory's config.json (``vae``, ``prior``, ``bc``, ...)."""
-    path = Path(run) / "config.json"
-    if not path.is_file():
-        raise UsageError(f"{run}: not a run directory (no config.json)")
-    return str(read_json(path).get("kind"))
-
-
 def check_new_output(out: Path, overwrite: bool, inputs: Sequence[Path]) -> None:
     """Refuse an existing non-empty ``out`` (unless ``overwrite``) and an ``out`` that is one
     of the inputs."""
@@ -172,13 +158,11 @@ def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path
     `mocapkit.offline.encode.encode_offline`. Returns ``out``.
     """
     from mocapkit.train.distributed import resolve_device
-    from mocapkit.train.trainers import load_trained
 
     run, out = Path(model_run).resolve(), Path(out)
     kind = run_kind(run)
-    if kind not in ("vae", "bc"):
-        raise UsageError(f"--model {run} is a {kind} run; encode takes a vae or bc run")
     torch_device = resolve_device(device)
+    trained = load_run(run, torch_device, expect=("vae", "bc"), flag="--model ")
     if kind == "bc":
         from mocapkit.offline.encode import encode_offline
 
@@ -186,10 +170,8 @@ def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path
             raise UsageError("--data is required with an offline (bc) encoder")
         dataset = open_dataset(data, "offline", "--data")
         check_new_output(out, overwrite, [dataset.root, run])
-        encode_offline(load_trained(run, torch_device), dataset, out, formats=tuple(formats),
-                       progress=progress)
+        encode_offline(trained, dataset, out, formats=tuple(formats), progress=progress)
         return out
-    trained = load_trained(run, torch_device)
     data = input_path(data, trained.config.data,
                        f"--data is required: {run} does not record its training dataset")
     dataset = open_dataset(data, "motion", "--data")
@@ -228,8 +210,7 @@ def default_prior_config(latents: str | Path | Dataset) -> PriorTrainConfig:
 
 @writes("out")
 def train_prior_stage(latents: str | Path | None, out: str | Path, config: PriorTrainConfig,
-                      resume: bool = False, *, progress: bool = True,
-                      ctx: DistContext | None = None) -> dict[str, Any]:
+                      resume: bool = False, *, ctx: DistContext | None = None) -> dict[str, Any]:
     """Train the latent prior on the train segments of ``latents`` (``config.val_clips``).
 
     Windows of ``seq_len + 1`` frames of (mean, std), unnormalized (context sampled from
@@ -254,12 +235,8 @@ def train_prior_stage(latents: str | Path | None, out: str | Path, config: Prior
                    if val_segments else None)
     train_means = torch.from_numpy(np.concatenate(segment_arrays(dataset, train_segments,
                                                                  "mean")))
-    from mocapkit.train.trainers import train_prior
-
-    return train_prior(config, windows, out, train_latent_means=train_means,
-                       val_windows=val_windows, provenance=provenance_of_latents(dataset),
-                       resume=resume, progress=progress,
-                       ctx=ctx or setup_distributed(config.device))
+    data = PriorData(windows, train_means, val_windows, provenance_of_latents(dataset))
+    return train(fit_prior, config, data, out, resume=resume, ctx=ctx)
 
 
 # -- sample -------------------------------------------------------------------------------------
@@ -304,9 +281,7 @@ def resolve_sample_config(config: SampleConfig) -> SampleConfig:
     """Absolute paths, ``vae`` / ``data`` from the prior's latents when not given, and
     ``context_frames`` from the prior's ``seq_len``."""
     prior_run = Path(config.prior).resolve()
-    if run_kind(prior_run) != "prior":
-        raise UsageError(f"--prior {prior_run} is a {run_kind(prior_run)} run, not a prior")
-    prior_config = RunDir(prior_run).read_config(PriorTrainConfig)
+    prior_config = read_run_config(prior_run, expect="prior", flag="--prior ")
     vae = config.vae or _recorded_input(prior_config.latents, "encoder_run", "--vae",
                                         str(prior_run))
     data = config.data or _recorded_input(prior_config.latents, "source_dataset", "--data",
@@ -323,7 +298,7 @@ def resolve_sample_config(config: SampleConfig) -> SampleConfig:
                                context_frames=context_frames, formats=tuple(config.formats))
 
 
-def check_sample_provenance(prior: TrainedModel, vae: TrainedModel, dataset: Dataset,
+def check_sample_provenance(prior: TrainedRun, vae: TrainedRun, dataset: Dataset,
                             prior_run: str, vae_run: str) -> None:
     """The prior must be trained on latents of this VAE, encoding this dataset."""
     _run_provenance_check(prior.provenance,
@@ -352,14 +327,11 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
     from mocapkit.models.continuation import continue_motion
     from mocapkit.shards.writer import DatasetWriter
     from mocapkit.train.distributed import resolve_device
-    from mocapkit.train.trainers import load_trained
 
     config = resolve_sample_config(config)
     device = resolve_device(config.device)
-    prior = load_trained(config.prior, device)
-    if run_kind(config.vae) != "vae":
-        raise UsageError(f"--vae {config.vae} is a {run_kind(config.vae)} run, not a VAE")
-    vae = load_trained(config.vae, device)
+    prior = load_run(config.prior, device, expect="prior", flag="--prior ")
+    vae = load_run(config.vae, device, expect="vae", flag="--vae ")
     dataset = open_dataset(config.data, "motion", "--data")
     latents = prior.config.latents
     if latents and (Path(latents) / "manifest.json").is_file():

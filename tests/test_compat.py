@@ -12,7 +12,7 @@ import torch
 
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
-from mocapkit.train.runs import load_run
+from mocapkit.runs import load_run
 
 LEGACY = Path(__file__).parent / "data" / "legacy"
 
@@ -65,5 +65,5 @@ def test_an_old_bc_run_loads_and_acts_the_same(legacy, expected):
 def test_an_old_lowlevel_run_loads_and_acts_the_same(legacy, expected):
     policy = load_run(legacy / "lowlevel")
     with torch.no_grad():
-        mean = policy.network(torch.from_numpy(expected["lowlevel_vector"])).mean
+        mean = policy.model(torch.from_numpy(expected["lowlevel_vector"])).mean
     np.testing.assert_allclose(mean.numpy(), expected["lowlevel_mean"], rtol=1e-6, atol=1e-6)

@@ -15,7 +15,7 @@ from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import sha256_file
 from mocapkit.offline.minari_io import collect, import_minari, kitchen_tasks_completed
 from mocapkit.offline.models import (
-    OfflineBC, action_errors, bc_config, build_bc_model, resolve_bc_config,
+    BCTrainConfig, OfflineBC, action_errors, bc_config, build_bc_model, resolve_bc_config,
 )
 from mocapkit.offline.rollout import ReenactmentLatents, numpy_policy, rollout
 from mocapkit.offline.steps import OfflineSteps
@@ -262,7 +262,7 @@ def test_encode_shapes_determinism_and_rebuild(kitchen):
     # the resolved config survives config.json; with the state dict it rebuilds the model
     resolved = resolve_bc_config(config, kitchen)
     assert (resolved.model.observation_dim, resolved.model.action_dim) == (59, 9)
-    stored = config_from_dict(json.loads(json.dumps(config_to_dict(resolved))))
+    stored = config_from_dict(json.loads(json.dumps(config_to_dict(resolved))), BCTrainConfig)
     assert config_to_dict(stored) == config_to_dict(resolved) and type(stored).kind == "bc"
     rebuilt = OfflineBC(stored.model)
     rebuilt.load_state_dict(model.state_dict())
@@ -308,7 +308,8 @@ def test_bc_loss_decreases_and_validation_errors(antmaze):
 
 def test_the_shared_train_loop_trains_bc(antmaze, tmp_path):
     from mocapkit.train.distributed import DistContext
-    from mocapkit.train.loop import prepare_run, train_loop
+    from mocapkit.train.loop import train_loop
+    from mocapkit.train.trainer import prepare_run
     from mocapkit.train.run_dir import RunDir
 
     config = resolve_bc_config(bc_config("antmaze", steps=12, batch_size=16, log_every=6,
@@ -320,7 +321,7 @@ def test_the_shared_train_loop_trains_bc(antmaze, tmp_path):
     prepare_run(run, config, resume=False, ctx=ctx)
     model = build_bc_model(config, antmaze)
     result = train_loop(model, dataset_batches(train, config.batch_size, config.seed), config,
-                        run, ctx, validate=lambda m: action_errors(m, val), progress=False)
+                        run, ctx, validate=lambda m: action_errors(m, val))
     assert result.step == 12 and result.final_checkpoint.exists()
     header = run.log_path.read_text().splitlines()[0].split(",")
     assert {"bc", "kl", "val_action_error", "val_action_error_zero"} <= set(header)

@@ -19,11 +19,11 @@ from mocapkit.models.prior import LatentPrior, PriorConfig
 from mocapkit.offline.models import OfflineBC, bc_config
 from mocapkit.offline.rollout import PriorLatents
 from mocapkit.offline.steps import OfflineSteps
-from mocapkit.offline.training import train_bc
+from mocapkit.pipelines.offline import train_bc_stage as train_bc
+from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit import provenance
 from mocapkit.train.run_dir import load_checkpoint
-from mocapkit.train.trainers import load_trained
 
 ANTMAZE = "AntMaze_Medium_Diverse_GR-v4"
 KITCHEN = "FrankaKitchen-v1"
@@ -94,7 +94,7 @@ def test_train_bc_writes_the_run_and_beats_zeros_on_training_data(bc_run, antmaz
     assert [int(r["step"]) for r in rows] == list(range(10, 61, 10))
     assert rows[-1]["val_action_error"] and rows[-1]["val_action_error_zero"]
     assert float(rows[-1]["loss"]) < float(rows[0]["loss"])
-    trained = load_trained(bc_run)
+    trained = load_run(bc_run)
     assert isinstance(trained.model, OfflineBC) and not trained.model.training
     assert trained.provenance[provenance.DATA_MANIFEST] == dataset.manifest_sha256
 
@@ -103,7 +103,7 @@ def test_train_bc_resume_reproduces_an_uninterrupted_run(antmaze, tmp_path):
     config = bc_config("antmaze", steps=12, batch_size=16, checkpoint_every=6, log_every=2,
                        device="cpu")
     whole = tmp_path / "whole"
-    train_bc(config, antmaze, whole, progress=False)
+    train_bc(config, antmaze, whole)
     killed = tmp_path / "killed"  # the same run killed after its step-6 checkpoint
     shutil.copytree(whole, killed)
     (killed / "checkpoints" / "final.pt").unlink()
@@ -133,7 +133,7 @@ def test_encode_shapes_values_and_provenance(latents, bc_run, antmaze):
     assert encoded.kind == "latent" and encoded.clip_ids == source.clip_ids
     assert [e.frames for e in encoded.clips] == [e.frames for e in source.clips] == [30] * 3
     assert encoded.manifest.formats == ["h5", "mcap"]
-    trained = load_trained(bc_run)
+    trained = load_run(bc_run)
     record = encoded.manifest.provenance
     assert record["encoder_kind"] == "bc"
     assert record[provenance.ENCODER_CHECKPOINT] == trained.checkpoint_sha256
@@ -181,9 +181,9 @@ def test_train_prior_on_offline_latents_uses_the_offline_prior(prior_run, latent
     model = json.loads((prior_run / "config.json").read_text())["model"]
     assert (model["latent_dim"], model["num_layers"], model["d_model"], model["num_components"],
             model["entropy_weight"], model["seq_len"]) == (8, 2, 256, 4, 0.01, 64)
-    prior = load_trained(prior_run)
+    prior = load_run(prior_run)
     assert prior.provenance[provenance.ENCODER_CHECKPOINT] == \
-        load_trained(bc_run).checkpoint_sha256
+        load_run(bc_run).checkpoint_sha256
     assert "val_nll_per_dim" in json.loads((prior_run / "metrics.json").read_text())
 
 
@@ -246,7 +246,7 @@ def test_a_prior_of_another_encoder_is_a_clear_error(bc_run, prior_run, antmaze,
     assert "different encoder checkpoint" in message and str(prior_run) in message
     assert not (other / "eval.json").exists()
     swapped = invoke("d4rl", "eval", "--policy", bc_run, "--prior", other, "-n", 1, code=2)
-    assert "not a prior" in one_line(swapped)
+    assert "is a bc run; expected a train prior run" in one_line(swapped)
 
 
 def test_prior_latents_sample_over_the_latent_history():
@@ -288,10 +288,10 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     assert imported.manifest.config["content_sha256"] == source.manifest.config["content_sha256"]
     encoded = Dataset.open(out / "latents")
     check_encodes(encoded, imported)
-    prior = load_trained(out / "prior")
+    prior = load_run(out / "prior")
     assert prior.model.config.num_components == 4
     assert prior.provenance[provenance.ENCODER_CHECKPOINT] == \
-        load_trained(out / "bc").checkpoint_sha256
+        load_run(out / "bc").checkpoint_sha256
     state = json.loads((out / "pipeline.json").read_text())["stages"]
     assert set(state) == {"import", "train_bc", "encode", "train_prior"}
 

@@ -25,7 +25,7 @@ from mocapkit.shards.validate import validate
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.run_dir import load_checkpoint
-from mocapkit.train.trainers import load_trained
+from mocapkit.runs import load_run
 
 
 def tiny_vae(steps: int = 6, seed: int = 0) -> list[str]:
@@ -95,7 +95,7 @@ def test_train_vae_writes_config_checkpoints_metrics_and_log(vae_run, data):
     assert [int(r["step"]) for r in read_log(vae_run)] == list(range(1, 7))
     # the VAE normalizes with the dataset's manifest statistics
     mean, std = Dataset.open(data).stats("vae_features").normalization()
-    model = load_trained(vae_run).model
+    model = load_run(vae_run).model
     np.testing.assert_allclose(model.feature_mean.numpy(), mean, rtol=1e-6)
     np.testing.assert_allclose(model.feature_std.numpy(), std, rtol=1e-6)
 
@@ -130,7 +130,7 @@ def test_encode_writes_latents_matching_the_source(latents, data, vae_run):
         (e.id, e.frames, e.dt) for e in source.clips]
     assert [(e.license, e.citation, e.source) for e in encoded.clips] == [
         (e.license, e.citation, e.source) for e in source.clips]
-    trained = load_trained(vae_run)
+    trained = load_run(vae_run)
     assert encoded.manifest.provenance == {
         "source_dataset": str(data.resolve()),
         "data_manifest_sha256": source.manifest_sha256,
@@ -163,7 +163,7 @@ def test_encode_is_deterministic(work, latents, vae_run, data):
 
 
 def test_interior_frames_equal_windowed_encoding(latents, vae_run, data):
-    vae = load_trained(vae_run).model
+    vae = load_run(vae_run).model
     reach = encoder_receptive_field(vae.config)
     assert reach == 4  # 1 conv + 1 residual block (2 convs) + 1 conv, kernel 3
     windows = MotionWindows(data, ["vae_features"], window=16, stride=5, pad=False)
@@ -255,7 +255,7 @@ def test_sample_writes_valid_continuations_with_plausibility(work, prior_run, va
                 "foot_skate_cm_per_s", "ground_offset_cm", "max_penetration_cm"):
         assert np.isfinite(report[key]), key
     assert first.license == Dataset.open(data).manifest.clip("SYN_A").license
-    assert samples.manifest.provenance["prior_checkpoint_sha256"] == load_trained(
+    assert samples.manifest.provenance["prior_checkpoint_sha256"] == load_run(
         prior_run).checkpoint_sha256
     settings = samples.manifest.config["sample"]  # --vae / --data from the prior's latents
     assert (settings["vae"], settings["data"]) == (str(vae_run.resolve()), str(data.resolve()))

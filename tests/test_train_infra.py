@@ -21,19 +21,20 @@ from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
 from mocapkit import provenance
 from mocapkit.train.config import (
-    CONFIG_KINDS, PriorTrainConfig, TrainConfig, VAETrainConfig, config_from_dict,
+    PriorTrainConfig, TrainConfig, VAETrainConfig, config_from_dict,
     config_to_dict, replace_config,
 )
 from mocapkit.train.distributed import DistContext, resolve_device, setup_distributed
 from mocapkit.train.distributed import teardown_distributed
-from mocapkit.train.loop import learning_rate, prepare_run, train_loop
+from mocapkit.train.loop import learning_rate, train_loop
+from mocapkit.train.trainer import prepare_run, train
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.sampling import (
     StepBatchSampler, batch_indices, callable_batches, dataset_batches, ordered_batch_indices,
     step_seed,
 )
 from mocapkit.train.splits import parse_val_clips, split_frames
-from mocapkit.train.trainers import load_trained, train_prior, train_vae
+from mocapkit.train.trainers import PriorData, VAEData, fit_prior, fit_vae, load_vae
 
 
 # -- configs ------------------------------------------------------------------------------------
@@ -52,14 +53,16 @@ def test_config_round_trip_and_errors():
     assert config.steps == 7 and config.lr == 3e-4 and config.model.latent_dim == 8
     data = json.loads(json.dumps(config_to_dict(config)))
     assert data["kind"] == "vae"
-    assert config_from_dict(data) == config
+    assert config_from_dict(data, VAETrainConfig) == config
     with pytest.raises(UsageError, match="unknown settings"):
-        config_from_dict({**data, "bogus": 1})
-    with pytest.raises(UsageError, match="expected 'prior'"):
+        config_from_dict({**data, "bogus": 1}, VAETrainConfig)
+    with pytest.raises(UsageError, match="a vae run, not a prior run"):
         config_from_dict(data, PriorTrainConfig)
+    old = {**data, "torch_threads": 1}  # a setting renamed since: old config.json files load
+    del old["threads"]
+    assert config_from_dict(old, VAETrainConfig).threads == 1
     with pytest.raises(UsageError, match="no setting"):
         replace_config(config, nonsense=3)
-    assert set(CONFIG_KINDS) >= {"vae", "prior"}
 
 
 def test_learning_rate_warmup():
@@ -195,13 +198,13 @@ def vae_stats():
 def test_train_vae_writes_the_run_directory(tmp_path):
     mean, std = vae_stats()
     data = RandomWindows()
-    metrics = train_vae(small_vae_config(), data, tmp_path / "run", feature_mean=mean,
-                        feature_std=std, train_clips=[data.features[1]],
-                        val_clips=[data.features[2]],
-                        provenance={"data_manifest_sha256": "ab" * 32}, progress=False)
+    metrics = train(fit_vae, small_vae_config(), VAEData(
+        data, mean, std, train_clips=[data.features[1]], val_clips=[data.features[2]],
+        provenance={"data_manifest_sha256": "ab" * 32}), tmp_path / "run")
     run = RunDir(tmp_path / "run")
     # the resolved config, with what the thread rule chose (MOCAPKIT_THREADS=1 under the tests)
-    assert run.read_config() == dataclasses.replace(small_vae_config(), threads_chosen=1)
+    assert run.read_config(VAETrainConfig) == dataclasses.replace(small_vae_config(),
+                                                                  threads_chosen=1)
     assert {"train_mpjpe_cm", "val_mpjpe_cm", "val_root_orientation_error_deg",
             "val_joint_angle_error_deg"} <= set(metrics)
     assert json.loads(run.metrics_path.read_text()) == pytest.approx(metrics)
@@ -213,7 +216,7 @@ def test_train_vae_writes_the_run_directory(tmp_path):
     rows = read_log(tmp_path / "run")
     assert [int(r["step"]) for r in rows] == list(range(1, 7))
     assert {"loss", "recon", "kl", "lr", "samples_per_s", "val_mpjpe_cm"} <= set(rows[0])
-    trained = load_trained(tmp_path / "run")
+    trained = load_vae(tmp_path / "run")
     assert not trained.model.training and trained.provenance == state["provenance"]
     torch.testing.assert_close(trained.model.state_dict(), state["model"])
 
@@ -235,15 +238,12 @@ def test_existing_run_without_resume_is_a_usage_error(tmp_path):
 def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path):
     mean, std = vae_stats()
     config = small_vae_config()
-    train_vae(config, RandomWindows(), tmp_path / "whole", feature_mean=mean, feature_std=std,
-              progress=False)
+    train(fit_vae, config, VAEData(RandomWindows(), mean, std), tmp_path / "whole")
     # crash while fetching the batch of step 5: steps 1-4 done, checkpoint at 3
     with pytest.raises(KeyboardInterrupt):
-        train_vae(config, RandomWindows(fail_at=8), tmp_path / "split", feature_mean=mean,
-                  feature_std=std, progress=False)
+        train(fit_vae, config, VAEData(RandomWindows(fail_at=8), mean, std), tmp_path / "split")
     assert len(read_log(tmp_path / "split")) == 4
-    train_vae(config, RandomWindows(), tmp_path / "split", feature_mean=mean, feature_std=std,
-              resume=True, progress=False)
+    train(fit_vae, config, VAEData(RandomWindows(), mean, std), tmp_path / "split", resume=True)
     whole, split = read_log(tmp_path / "whole"), read_log(tmp_path / "split")
     assert [r["step"] for r in split] == [r["step"] for r in whole]
     for a, b in zip(whole, split):
@@ -257,12 +257,12 @@ def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path):
 def test_resume_checks_provenance(tmp_path):
     mean, std = vae_stats()
     config = small_vae_config(steps=2)
-    train_vae(config, RandomWindows(), tmp_path / "run", feature_mean=mean, feature_std=std,
-              provenance={"data_manifest_sha256": "1" * 64}, progress=False)
+    train(fit_vae, config, VAEData(RandomWindows(), mean, std,
+                                   provenance={"data_manifest_sha256": "1" * 64}), tmp_path / "run")
     with pytest.raises(ProvenanceError, match="data manifest"):
-        train_vae(small_vae_config(steps=4), RandomWindows(), tmp_path / "run", feature_mean=mean,
-                  feature_std=std, provenance={"data_manifest_sha256": "2" * 64}, resume=True,
-                  progress=False)
+        train(fit_vae, small_vae_config(steps=4), VAEData(
+            RandomWindows(), mean, std, provenance={"data_manifest_sha256": "2" * 64}),
+            tmp_path / "run", resume=True)
 
 
 def test_provenance_record_and_check(tmp_path):
@@ -292,8 +292,8 @@ def test_train_prior_reports_nll_and_baselines(tmp_path):
     config = PriorTrainConfig(steps=60, batch_size=8, log_every=20, device="cpu",
                               model=PriorConfig(latent_dim=4, d_model=32, num_layers=1,
                                                 num_components=2, seq_len=8))
-    metrics = train_prior(config, Windows(), tmp_path / "prior", train_latent_means=means,
-                          val_windows=Windows(), progress=False)
+    metrics = train(fit_prior, config, PriorData(Windows(), means, Windows()),
+                    tmp_path / "prior")
     assert metrics["val_frames"] == (200 - 9) * 8
     assert metrics["val_nll_per_dim"] < metrics["baseline_fitted_gaussian_nll_per_dim"]
     assert metrics["baseline_fitted_gaussian_nll_per_dim"] < metrics[
@@ -335,7 +335,7 @@ def _train_toy(ctx: DistContext, out, batch_size: int) -> nn.Module:
         torch.manual_seed(123)
         model = ToyRegression()
     batches = dataset_batches(ToyData(), batch_size, config.seed, ctx.rank, ctx.world_size)
-    train_loop(model, batches, config, run, ctx, progress=False)
+    train_loop(model, batches, config, run, ctx)
     return model
 
 
@@ -354,8 +354,7 @@ def test_train_loop_takes_a_batch_sampling_callable(tmp_path):
         return {"x": data.x[rows], "y": data.y[rows]}
 
     torch.manual_seed(0)
-    result = train_loop(ToyRegression(), callable_batches(sample), config, run, DistContext(),
-                        progress=False)
+    result = train_loop(ToyRegression(), callable_batches(sample), config, run, DistContext())
     assert seen == list(range(6)) and result.step == 6
     assert [int(r["step"]) for r in read_log(tmp_path / "run")] == [3, 6]
 

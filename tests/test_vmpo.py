@@ -1,7 +1,7 @@
 """V-MPO and the low-level policy: the loss pieces on constructed batches (advantage weights,
 temperature and KL duals, decoupled KL, bootstrapped value targets), the target policy refresh,
 determinism and exact resume, a 2-process gloo run, `train lowlevel` through the CLI with
-provenance checks, and `load_policy`."""
+provenance checks, and `load_lowlevel`."""
 
 from __future__ import annotations
 
@@ -22,8 +22,10 @@ from mocapkit.data.latents import latent_features, latent_provenance
 from mocapkit.errors import UsageError
 from mocapkit.envs.tracking import TrackingEnv
 from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
-from mocapkit.rl import load_policy
-from mocapkit.rl.lowlevel import LowLevelTrainConfig, build_learner, fit_lowlevel, train_lowlevel
+from mocapkit.rl.lowlevel import (
+    LowLevelData, LowLevelTrainConfig, build_learner, fit_lowlevel, run_vmpo,
+)
+from mocapkit.rl.policy import load_lowlevel
 from mocapkit.rl.rollout import RolloutCollector
 from mocapkit.rl.vmpo import (
     Duals, VMPOConfig, advantage_weights, alpha_loss, bootstrapped_returns,
@@ -33,7 +35,7 @@ from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.distributed import setup_distributed, teardown_distributed
-from mocapkit.train.loop import prepare_run
+from mocapkit.train.trainer import prepare_run, train
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 
 LATENT_DIM = 4
@@ -56,6 +58,10 @@ def tiny_config(**overrides) -> LowLevelTrainConfig:
                                log_every=1, checkpoint_every=2, device="cpu", eval_envs=2,
                                vmpo=VMPOConfig(unroll=6, target_update_period=2))
     return dataclasses.replace(base, **overrides)
+
+
+def train_lowlevel(config, clips, latents, out, resume=False):
+    return train(fit_lowlevel, config, LowLevelData(clips, latents), out, resume=resume)
 
 
 def model_state(run) -> dict[str, torch.Tensor]:
@@ -192,31 +198,29 @@ def test_environment_state_restores_bit_for_bit(clips, latents):
 
 # -- training: target policy, determinism, resume, DDP -----------------------------------------
 def test_target_policy_is_copied_every_k_updates(clips, latents, tmp_path):
-    # K = 2: the target is refreshed before updates 0 and 2, so after 3 updates it holds the
-    # online policy of 2 updates, and after 4 still that one
+    # K = 2: the target is refreshed at the end of updates 2 and 4, so after 3 updates it holds
+    # the online policy of 2 updates (which acted in update 3), and after 4 that of 4
     for steps in (2, 3, 4):
-        train_lowlevel(tiny_config(steps=steps), clips, latents, tmp_path / f"s{steps}",
-                       progress=False)
+        train_lowlevel(tiny_config(steps=steps), clips, latents, tmp_path / f"s{steps}")
     two, three, four = (model_state(tmp_path / f"s{n}") for n in (2, 3, 4))
     online = [k for k in two if k.startswith("policy.")]
     for name in online:
         target = "target_" + name
+        assert torch.equal(two[target], two[name]), name
         assert torch.equal(three[target], two[name]), name
-        assert torch.equal(four[target], two[name]), name
+        assert torch.equal(four[target], four[name]), name
     assert any(not torch.equal(three[n], three["target_" + n]) for n in online)
 
 
 def test_same_seed_same_losses_and_exact_resume(clips, latents, tmp_path):
     config = tiny_config()
-    train_lowlevel(config, clips, latents, tmp_path / "a", progress=False)
-    train_lowlevel(config, clips, latents, tmp_path / "b", progress=False)
-    train_lowlevel(dataclasses.replace(config, seed=1), clips, latents, tmp_path / "c",
-                   progress=False)
+    train_lowlevel(config, clips, latents, tmp_path / "a")
+    train_lowlevel(config, clips, latents, tmp_path / "b")
+    train_lowlevel(dataclasses.replace(config, seed=1), clips, latents, tmp_path / "c")
     # interrupted after 3 updates (checkpoint at 2), resumed to 4
-    train_lowlevel(dataclasses.replace(config, steps=3), clips, latents, tmp_path / "d",
-                   progress=False)
+    train_lowlevel(dataclasses.replace(config, steps=3), clips, latents, tmp_path / "d")
     (tmp_path / "d" / "checkpoints" / "final.pt").unlink()  # as if it crashed after step 3
-    train_lowlevel(config, clips, latents, tmp_path / "d", resume=True, progress=False)
+    train_lowlevel(config, clips, latents, tmp_path / "d", resume=True)
     a, b, c, d = (read_log(tmp_path / r) for r in "abcd")
     losses = [[row["loss"] for row in rows] for rows in (a, b, c, d)]
     assert losses[0] == losses[1] == losses[3] and losses[0] != losses[2]
@@ -235,9 +239,9 @@ def _ddp_worker(rank: int, world_size: int, port: int, out: str, config, clips, 
     torch.set_num_threads(1)
     ctx = setup_distributed("cpu")
     run = RunDir(out)
-    prepare_run(run, config, False, ctx)
-    fit = fit_lowlevel(config, clips, latents, run, ctx, progress=False)
-    torch.save(fit.learner.state_dict(), os.path.join(results, f"rank{rank}.pt"))
+    config = prepare_run(run, config, False, ctx)
+    learner, _, _ = run_vmpo(config, LowLevelData(clips, latents), run, ctx)
+    torch.save(learner.state_dict(), os.path.join(results, f"rank{rank}.pt"))
     teardown_distributed()  # mp.spawn stops the other rank if this one raised
 
 
@@ -318,9 +322,9 @@ def test_train_lowlevel_command_writes_the_run_and_checks_provenance(clips, tmp_
     result = runner.invoke(app, ["train", "lowlevel", "--resume", str(run), "--steps", "3"])
     assert result.exit_code == 0, result.output
     assert load_checkpoint(run / "checkpoints" / "final.pt")["step"] == 3
-    policy = load_policy(run)
-    assert not policy.network.training
-    assert all(not p.requires_grad for p in policy.network.parameters())
+    policy = load_lowlevel(run)
+    assert not policy.model.training
+    assert all(not p.requires_grad for p in policy.model.parameters())
     assert "reference_latent" not in policy.observation_sizes and policy.latent_size == LATENT_DIM
     env = TrackingEnv(list(Dataset.open(data).iter_clips()), 5,
                       LowLevelTrainConfig(latent_dim=LATENT_DIM).env_config())
@@ -337,9 +341,9 @@ def test_train_lowlevel_command_writes_the_run_and_checks_provenance(clips, tmp_
 
 def test_comic_policy_trains_without_latents_and_acts_from_references(clips, tmp_path):
     config = tiny_config(steps=2, policy="comic", latent_dim=None, comic_latent_dim=6)
-    metrics = train_lowlevel(config, clips, None, tmp_path / "comic", progress=False)
+    metrics = train_lowlevel(config, clips, None, tmp_path / "comic")
     assert metrics["final_train_latent_kl"] > 0 and np.isfinite(metrics["eval_reward_per_step"])
-    policy = load_policy(tmp_path / "comic")
+    policy = load_lowlevel(tmp_path / "comic")
     env = TrackingEnv(clips, 4, config.env_config())
     obs = env.reset()
     assert "reference_rel_joints" not in policy.observation_sizes and policy.latent_size == 6

@@ -1,6 +1,9 @@
-"""Loss helpers shared by the models: masked means and the Gaussian KL."""
+"""Loss helpers shared by the models: masked means, the diagonal-Gaussian KL, the inverse
+softplus (for parameters kept positive as softplus(raw))."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -17,3 +20,8 @@ def masked_mean(values: Tensor, mask: Tensor | None) -> Tensor:
 def gaussian_kl(mean: Tensor, std: Tensor) -> Tensor:
     """KL(N(mean, std^2) || N(0, 1)) elementwise, nats."""
     return 0.5 * (mean.square() + std.square() - 1.0) - torch.log(std)
+
+
+def inverse_softplus(value: float) -> float:
+    """The raw parameter x with softplus(x) = ``value`` (> 0)."""
+    return math.log(math.expm1(value))

@@ -13,24 +13,19 @@ tasks and time limit are the data's.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
-import torch
-
+from mocapkit import provenance as prov
 from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import write_json_atomic
 from mocapkit.offline.models import OfflineBC
-from mocapkit.outputs import writes
 from mocapkit.offline.rollout import (
     PriorLatents, ReenactmentLatents, RolloutResult, numpy_policy, rollout,
 )
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.offline.training import open_offline
 from mocapkit.shards.dataset import Dataset
-from mocapkit import provenance as prov
-
-if TYPE_CHECKING:
-    from mocapkit.train.trainers import TrainedModel
+from mocapkit.train.trainer import TrainedRun
 
 EVAL_NAME = "eval.json"
 SOURCES = ("reenactment", "prior")
@@ -72,42 +67,29 @@ def check_prior_for(prior, policy) -> None:
                               f"{policy.model.config.latent_dim}-d ones")
 
 
-def load_bc(run: str | Path, device: str | torch.device = "cpu") -> TrainedModel:
-    """The `TrainedModel` of a ``train bc`` run; UsageError for any other run."""
-    from mocapkit.train.trainers import load_trained
-
-    trained = load_trained(run, device)
-    if not isinstance(trained.model, OfflineBC):
-        raise UsageError(f"--policy {run} is a {type(trained.config).kind} run, not a train bc "
-                         "run")
-    return trained
-
-
-@writes("policy_run")
-def evaluate(policy_run: str | Path, prior_run: str | Path | None = None, episodes: int = 10,
+def evaluate(policy: TrainedRun, prior: TrainedRun | None = None, episodes: int = 10,
              seed: int = 0, data: str | Path | None = None, max_steps: int | None = None,
              temperature: float = 1.0, device: str = "cpu",
              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Roll the ``train bc`` run ``policy_run`` out ``episodes`` times per latent source and
-    write ``RUN/eval.json`` (returned): ``sources`` -> {source: `RolloutResult.to_json`}
-    (``return_mean``, ``episodes``, ``success_rate`` (AntMaze) or ``completed_subtasks_mean``
-    (Kitchen), per-episode records) and the settings used.
+    """Roll the ``train bc`` run ``policy`` out ``episodes`` times per latent source and write
+    ``RUN/eval.json`` (returned; the caller holds RUN's output lock): ``sources`` -> {source:
+    `RolloutResult.to_json`} (``return_mean``, ``episodes``, ``success_rate`` (AntMaze) or
+    ``completed_subtasks_mean`` (Kitchen), per-episode records) and the settings used.
 
-    ``data``: the offline dataset whose episodes are re-enacted (default: the one the policy
-    was trained on, from RUN/config.json). ``max_steps`` caps episodes below the env's time
-    limit; ``temperature`` scales the prior's sampling.
+    ``prior``: a prior trained on this policy's latents (checked, `check_prior_for`). ``data``:
+    the offline dataset whose episodes are re-enacted (default: the one the policy was trained
+    on, from RUN/config.json). ``max_steps`` caps episodes below the env's time limit;
+    ``temperature`` scales the prior's sampling.
     """
-    from mocapkit.train.trainers import load_trained
-
     if episodes < 1:
         raise UsageError("--episodes must be at least 1")
-    policy = load_bc(policy_run, device)
-    prior = None
-    if prior_run is not None:
-        prior = load_trained(prior_run, device)
+    if not isinstance(policy.model, OfflineBC):
+        raise UsageError(f"--policy {policy.run} is a {type(policy.config).kind} run, not a "
+                         "train bc run")
+    if prior is not None:
         check_prior_for(prior, policy)
     if data is None and policy.config.data is None:
-        raise UsageError(f"{policy_run}: no dataset recorded in config.json; pass --data")
+        raise UsageError(f"{policy.run}: no dataset recorded in config.json; pass --data")
     dataset = open_offline(data if data is not None else policy.config.data)
     env_id, env_kwargs = env_spec_of(dataset)
     config = policy.model.config
@@ -137,6 +119,6 @@ def evaluate(policy_run: str | Path, prior_run: str | Path | None = None, episod
         "temperature": temperature,
         "sources": {name: result.to_json() for name, result in results.items()},
     }
-    write_json_atomic(Path(policy_run) / EVAL_NAME, report)
+    write_json_atomic(policy.run / EVAL_NAME, report)
     return report
 

@@ -36,6 +36,7 @@ from mocapkit.offline.envs import env_dt, env_family, make_env, make_env_from_sp
 from mocapkit.outputs import discard_staging, make_staging_dir, output_lock, writes
 from mocapkit.shards.manifest import Manifest
 from mocapkit.shards.writer import DEFAULT_SHARD_BYTES, DatasetWriter
+from mocapkit.train.trainer import TrainedRun
 
 D4RL_LICENSE = "CC BY 4.0 (D4RL datasets)"
 D4RL_CITATION = ("J. Fu, A. Kumar, O. Nachum, G. Tucker, S. Levine. D4RL: Datasets for Deep "
@@ -72,8 +73,9 @@ def check_dataset_id(dataset_id: str) -> None:
 
 
 # -- collect ----------------------------------------------------------------------------------
-def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy: str = "random",
-            seed: int = 0, progress: Progress | None = None, prior: str | None = None,
+def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str,
+            policy: str | TrainedRun = "random", seed: int = 0,
+            progress: Progress | None = None, prior: TrainedRun | None = None,
             temperature: float = 1.0) -> Path:
     """Run ``episodes`` episodes of at most ``max_steps`` steps (an episode also ends when the
     environment terminates or its time limit truncates it; a cut at ``max_steps`` is recorded as
@@ -83,15 +85,16 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
     seeded with ``seed``, so a seed gives the same dataset. Infos recorded per observation:
     AntMaze ``success``, ``qpos`` (15), ``qvel`` (14), ``goal`` (2) (as D4RL's AntMaze
     datasets); Kitchen ``episode_task_completions`` (bool per task, tasks sorted by name).
-    ``policy`` is ``random`` or a ``train bc`` run directory (`rollout.TrainedActor`: a random
-    latent per episode, or latents sampled from the ``prior`` run). Returns the dataset folder.
+    ``policy`` is ``random`` or a loaded ``train bc`` run (`rollout.TrainedActor`: a random
+    latent per episode, or latents sampled from the loaded ``prior`` run). Returns the dataset
+    folder.
     """
     check_dataset_id(dataset_id)
     if episodes < 1 or max_steps < 1:
         raise UsageError("--episodes and --max-steps must be at least 1")
-    if policy not in POLICIES and not (Path(policy) / "config.json").is_file():
-        raise UsageError(f"--policy must be random or a train bc run directory, not {policy!r}")
-    if prior is not None and policy in POLICIES:
+    if isinstance(policy, str) and policy not in POLICIES:
+        raise UsageError(f"--policy must be random or a train bc run, not {policy!r}")
+    if prior is not None and isinstance(policy, str):
         raise UsageError("--prior needs --policy RUN (a train bc run)")
     folder = minari_root() / dataset_id
     with output_lock(folder):
@@ -103,16 +106,16 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
     return folder
 
 
-def _collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy: str,
-             seed: int, progress: Progress | None, prior: str | None, temperature: float
-             ) -> None:
+def _collect(env_id: str, episodes: int, max_steps: int, dataset_id: str,
+             policy: str | TrainedRun, seed: int, progress: Progress | None,
+             prior: TrainedRun | None, temperature: float) -> None:
     import minari
 
     family = env_family(env_id)
     env = make_env(env_id)
     try:
         env.action_space.seed(seed)
-        if policy in POLICIES:
+        if isinstance(policy, str):
             act = lambda observation, episode, step: env.action_space.sample()  # noqa: E731
         else:
             from mocapkit.offline.rollout import TrainedActor
@@ -132,12 +135,13 @@ def _collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy
             warnings.simplefilter("ignore")  # Minari nags about unset optional metadata
             minari.create_dataset_from_buffers(
                 dataset_id, buffers, env=env, algorithm_name=(
-                    "random policy" if policy in POLICIES else
-                    f"mocapkit train bc policy {Path(policy).name}"
-                    + (f" with prior {Path(prior).name}" if prior else "")),
+                    "random policy" if isinstance(policy, str) else
+                    f"mocapkit train bc policy {policy.run.name}"
+                    + (f" with prior {prior.run.name}" if prior else "")),
                 author="mocapkit d4rl collect", description=(
                     f"{episodes} episodes of at most {max_steps} steps of {env_id} with the "
-                    f"policy {policy}, seed {seed} (mocapkit d4rl collect)."),
+                    f"policy {policy if isinstance(policy, str) else policy.run}, seed {seed} "
+                    "(mocapkit d4rl collect)."),
                 requirements=_requirements())
     finally:
         env.close()

@@ -30,9 +30,10 @@ from torch import Tensor, nn
 from mocapkit.errors import UsageError
 from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.models.losses import gaussian_kl
+from mocapkit.models.mlp import D2RLMLP
 from mocapkit.offline.steps import ACTION_FEATURE, OBSERVATION_FEATURE
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train.config import TrainConfig, register_config, replace_config
+from mocapkit.train.config import TrainConfig, replace_config
 
 _LOG_STD_RANGE = (-10.0, 2.0)
 
@@ -54,7 +55,6 @@ class BCModelConfig:
     kl_weight: float = 1e-3
 
 
-@register_config
 @dataclass
 class BCTrainConfig(TrainConfig):
     """`train bc` (App. C.6): 0.2M steps, batch 256, Adam 3e-4 (no warm-up)."""
@@ -110,23 +110,6 @@ def resolve_bc_config(config: BCTrainConfig, dataset: Dataset) -> BCTrainConfig:
                                          action_dim=action.shape[0]))
 
 
-class SkipMLP(nn.Module):
-    """``layers`` x ``hidden`` ReLU MLP with D2RL skips: hidden layer i > 0 sees [h, x]."""
-
-    def __init__(self, in_dim: int, out_dim: int, hidden: int, layers: int):
-        super().__init__()
-        self.hidden = nn.ModuleList(
-            [nn.Linear(in_dim, hidden)] +
-            [nn.Linear(hidden + in_dim, hidden) for _ in range(layers - 1)])
-        self.out = nn.Linear(hidden, out_dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        h = torch.relu(self.hidden[0](x))
-        for layer in self.hidden[1:]:
-            h = torch.relu(layer(torch.cat([h, x], -1)))
-        return self.out(h)
-
-
 class OfflineBC(nn.Module):
     """Encoder q(z | next F observations) and policy pi(a | last H observations, tanh z).
 
@@ -144,10 +127,12 @@ class OfflineBC(nn.Module):
         dim = config.observation_dim
         self.register_buffer("observation_mean", torch.zeros(dim))
         self.register_buffer("observation_std", torch.ones(dim))
-        self.encoder = SkipMLP(config.future * dim, 2 * config.latent_dim,
-                               config.encoder_hidden, config.encoder_layers)
-        self.policy = SkipMLP(config.history * dim + config.latent_dim, config.action_dim,
-                              config.hidden, config.layers)
+        self.encoder = D2RLMLP(config.future * dim, config.encoder_hidden,
+                               config.encoder_layers, 2 * config.latent_dim, activation="relu",
+                               input_norm=False)
+        self.policy = D2RLMLP(config.history * dim + config.latent_dim, config.hidden,
+                              config.layers, config.action_dim, activation="relu",
+                              input_norm=False)
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
         """Observation mean and std (D,); std is floored at `OBSERVATION_STD_FLOOR`."""

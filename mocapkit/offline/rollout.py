@@ -162,22 +162,20 @@ class TrainedActor:
     """A ``train bc`` run acting in an environment one observation at a time (for `collect`):
     it keeps the observation stack and asks a latent source per step. Without a prior, episode
     i holds one latent tanh(z), z ~ N(0, I) seeded with ``seed + i`` (a random skill per
-    episode); with a prior, that latent starts an autoregressive `PriorLatents` sequence."""
+    episode); with a prior (trained on this policy's latents), that latent starts an
+    autoregressive `PriorLatents` sequence."""
 
-    def __init__(self, run, prior_run=None, seed: int = 0, temperature: float = 1.0,
+    def __init__(self, policy, prior=None, seed: int = 0, temperature: float = 1.0,
                  max_episodes: int = 1, device: str | torch.device = "cpu"):
-        from mocapkit.offline.evaluate import check_prior_for, load_bc
-        from mocapkit.train.trainers import load_trained
+        from mocapkit.offline.evaluate import check_prior_for
 
-        trained = load_bc(run, device)
-        config = trained.model.config
+        config = policy.model.config
         self.history = config.history
-        self.policy = numpy_policy(trained.model, device)
+        self.policy = numpy_policy(policy.model, device)
         first = [np.tanh(np.random.default_rng(seed + i).standard_normal(config.latent_dim))
                  .astype(np.float32) for i in range(max_episodes)]
-        if prior_run is not None:
-            prior = load_trained(prior_run, device)
-            check_prior_for(prior, trained)
+        if prior is not None:
+            check_prior_for(prior, policy)
             self.latents: LatentSource = PriorLatents(prior.model, first, seed, temperature,
                                                       device)
         else:

@@ -1,4 +1,5 @@
-"""`train_bc`: the jointly trained encoder + BC policy on the shared `train_loop`.
+"""`fit_bc`: the jointly trained encoder + BC policy (a `mocapkit.train.trainer` trainer on the
+shared `train_loop`), and `load_bc`.
 
 The dataset's episodes are split into training and validation steps with
 `mocapkit.train.splits.split_frames` (``--val-clips``; by default whole episodes when there are
@@ -10,22 +11,23 @@ resume with other data is refused.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from mocapkit import provenance as prov
 from mocapkit.errors import InputError, UsageError
 from mocapkit.offline.envs import FAMILIES
-from mocapkit.outputs import writes
-from mocapkit.offline.models import BCTrainConfig, action_errors, build_bc_model, resolve_bc_config
+from mocapkit.offline.models import BCTrainConfig, OfflineBC, action_errors, build_bc_model
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.shards.dataset import Dataset
-from mocapkit import provenance as prov
-from mocapkit.train.distributed import DistContext, setup_distributed
-from mocapkit.train.loop import prepare_run, train_loop
+from mocapkit.train.distributed import DistContext
+from mocapkit.train.loop import train_loop
 from mocapkit.train.run_dir import RunDir
 from mocapkit.train.sampling import dataset_batches
 from mocapkit.train.splits import split_frames
+from mocapkit.train.trainer import TrainedRun, load_trained
 
 
 def open_offline(data: str | Path | Dataset) -> Dataset:
@@ -60,39 +62,24 @@ def split_steps(config: BCTrainConfig, dataset: Dataset) -> tuple[OfflineSteps, 
             OfflineSteps(dataset, history, future, ranges=split.val))
 
 
-@writes("out")
-def train_bc(config: BCTrainConfig, data: str | Path | Dataset | None, out: str | Path, *,
-             resume: bool = False, progress: bool = True,
-             ctx: DistContext | None = None) -> dict[str, Any]:
-    """Train the encoder + BC on the offline dataset ``data`` into the run directory ``out``
-    (``data`` None with ``resume``: the dataset recorded in RUN/config.json). The resolved
-    config records the dataset's absolute path as ``data`` (what ``d4rl eval`` re-enacts).
+def fit_bc(config: BCTrainConfig, data: Dataset, run: RunDir, ctx: DistContext
+           ) -> dict[str, Any]:
+    """Train the encoder + BC on the offline dataset ``data`` (``config`` resolved for it:
+    `resolve_bc_config`, ``data`` its path, which ``d4rl eval`` re-enacts).
 
-    RUN/metrics.json (returned; {} on ranks other than 0): ``val_action_error`` and
-    ``val_action_error_zero`` (mean ||pi(s, tanh(mean)) - a|| and mean ||a|| over the
-    validation steps), the same on the training steps as ``train_action_error(_zero)``,
-    ``train_steps`` / ``val_steps`` counts and the last log interval's loss terms as
-    ``final_train_*``.
+    Metrics: ``val_action_error`` and ``val_action_error_zero`` (mean ||pi(s, tanh(mean)) - a||
+    and mean ||a|| over the validation steps), the same on the training steps as
+    ``train_action_error(_zero)``, ``train_steps`` / ``val_steps`` counts and the last log
+    interval's loss terms as ``final_train_*``.
     """
-    if data is None:
-        data = RunDir(out).read_config(BCTrainConfig).data if resume else None
-        if data is None:
-            raise UsageError("--data is required (only --resume reads it from RUN/config.json)")
-    dataset = open_offline(data)
-    check_env(config, dataset)
-    config = replace(resolve_bc_config(config, dataset),
-                     data=str(Path(dataset.root).resolve()))
-    ctx = ctx or setup_distributed(config.device)
-    run = RunDir(out)
-    config = prepare_run(run, config, resume, ctx)
-    train, val = split_steps(config, dataset)
-    model = build_bc_model(config, dataset)
+    train, val = split_steps(config, data)
+    model = build_bc_model(config, data)
     batches = dataset_batches(train, config.batch_size, config.seed, ctx.rank, ctx.world_size,
                               config.num_workers)
     validate = (lambda m: action_errors(m, val)) if len(val) else None
     result = train_loop(model, batches, config, run, ctx,
-                        provenance={prov.DATA_MANIFEST: dataset.manifest_sha256 or ""},
-                        validate=validate, progress=progress)
+                        provenance={prov.DATA_MANIFEST: data.manifest_sha256 or ""},
+                        validate=validate)
     if not ctx.is_main:
         return {}
     model.eval()
@@ -101,5 +88,8 @@ def train_bc(config: BCTrainConfig, data: str | Path | Dataset | None, out: str 
     if len(val):
         metrics.update({f"val_{k}": v for k, v in action_errors(model, val).items()})
     metrics.update(train_steps=len(train), val_steps=len(val))
-    run.write_metrics(metrics)
     return metrics
+
+
+def load_bc(run: str | Path, device: str | torch.device = "cpu") -> TrainedRun:
+    return load_trained(run, BCTrainConfig, lambda config: OfflineBC(config.model), device)

@@ -1,7 +1,3 @@
 """The low-level tracking policy: V-MPO (`vmpo`), its networks (`networks`), unrolls and
 evaluation in the tracking environment (`rollout`), the `train lowlevel` trainer (`lowlevel`)
-and the frozen trained policy (`policy.load_policy`)."""
-
-from mocapkit.rl.policy import LowLevelPolicy, load_policy
-
-__all__ = ["LowLevelPolicy", "load_policy"]
+and the frozen trained policy (`policy.load_lowlevel`)."""

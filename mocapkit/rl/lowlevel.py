@@ -1,11 +1,11 @@
 """The low-level tracking policy trainer (`train lowlevel`): V-MPO on the batched tracking
 environment, through the shared training loop.
 
-One training step = one V-MPO update: every process first collects an unroll of
-``vmpo.unroll`` steps on its own ``batch_size`` environments with the target policy (the loop's
-batch source, `RolloutCollector`), then the loop computes `VMPOLearner.loss`, all-reduces the
-gradients (DDP under torchrun: gloo on CPU, nccl on CUDA) and steps Adam. The target policy is
-refreshed from the online one before the unrolls of every ``target_update_period``-th update.
+One training step = one `vmpo.update`: every process collects an unroll of ``vmpo.unroll`` steps
+on its own ``batch_size`` environments with the target policy (`RolloutCollector`), then the
+loop's optimizer step computes `VMPOLearner.loss`, all-reduces the gradients (DDP under
+torchrun: gloo on CPU, nccl on CUDA) and steps Adam; every ``target_update_period`` updates the
+target policy is refreshed from the online one.
 Checkpoints hold every rank's environments (`RolloutCollector.state_dict`), so a resumed run
 continues exactly (same world size; otherwise its environments restart from the seed).
 
@@ -19,7 +19,6 @@ from __future__ import annotations
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,12 +33,12 @@ from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 from mocapkit.rl.networks import ComicPolicy, LatentPolicy, ObservationLayout, ValueNetwork
 from mocapkit.rl.rollout import RolloutCollector, evaluate_from_clip_starts
-from mocapkit.rl.vmpo import VMPOConfig, VMPOLearner
-from mocapkit.train.config import TrainConfig, register_config
-from mocapkit.train.distributed import DistContext, setup_distributed
-from mocapkit.train.loop import LoopResult, prepare_run, train_loop
+from mocapkit.rl.vmpo import VMPOConfig, VMPOLearner, update
+from mocapkit.train.config import TrainConfig
+from mocapkit.train.distributed import DistContext
+from mocapkit.train.loop import LoopResult, train_loop
 from mocapkit.train.run_dir import RunDir
-from mocapkit.train.sampling import callable_batches, stream_seed
+from mocapkit.train.sampling import stream_seed
 
 POLICIES = ("vmpo-latent", "comic")
 COMIC_REFERENCE_OBSERVATIONS: tuple[str, ...] = (
@@ -51,7 +50,6 @@ ENV_STREAM = 2
 """`stream_seed` key of the environments' episode starts."""
 
 
-@register_config
 @dataclass
 class LowLevelTrainConfig(TrainConfig):
     """`train lowlevel` (paper App. C: V-MPO, 4 x 1024 D2RL MLPs, lr 1e-4, 160 trajectories x
@@ -122,80 +120,72 @@ def build_learner(config: LowLevelTrainConfig) -> tuple[VMPOLearner, Observation
     return VMPOLearner(policy, value, vmpo), layout
 
 
-def train_lowlevel(config: LowLevelTrainConfig, clips: Sequence[Clip],
-                   latents: Sequence[np.ndarray] | None, out: str | Path, *,
-                   provenance: dict[str, str] | None = None, resume: bool = False,
-                   progress: bool = True, ctx: DistContext | None = None) -> dict[str, Any]:
-    """Train the low-level policy on ``clips`` (dm_control reference features, one dt) with
-    per-clip ``latents`` (T_c, latent_dim) (None: zeros; the comic policy does not read them).
-    Returns RUN/metrics.json's figures (rank 0; {} elsewhere)."""
-    ctx = ctx or setup_distributed(config.device)
-    run = RunDir(out)
-    config = prepare_run(run, config, resume, ctx)
-    fit = fit_lowlevel(config, clips, latents, run, ctx, provenance=provenance,
-                       progress=progress)
+@dataclass
+class LowLevelData:
+    """What `fit_lowlevel` learns from: reference ``clips`` (dm_control features, one dt), their
+    per-clip ``latents`` (T_c, latent_dim) (None: the comic policy, which does not read them),
+    and the ``provenance`` to record."""
+
+    clips: Sequence[Clip]
+    latents: Sequence[np.ndarray] | None = None
+    provenance: dict[str, str] = field(default_factory=dict)
+
+
+def fit_lowlevel(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: DistContext
+                 ) -> dict[str, Any]:
+    """Train the low-level policy with V-MPO, then evaluate it and zero actions from every
+    clip's first frame (metrics ``eval_*``, ``zero_action_*``, ``env_samples``)."""
+    learner, result, evaluate = run_vmpo(config, data, run, ctx)
     if not ctx.is_main:
         return {}
-    metrics: dict[str, Any] = {
-        **fit.result.summary(),
-        "env_samples": fit.result.step * config.samples_per_step * ctx.world_size,
-        **{f"eval_{k}": v for k, v in fit.evaluation.items()},
-        **{f"zero_action_{k}": v for k, v in fit.zero_action.items() if k != "episodes"},
-    }
-    run.write_metrics(metrics)
-    return metrics
-
-
-@dataclass
-class LowLevelFit:
-    learner: VMPOLearner
-    result: LoopResult
-    evaluation: dict[str, float]  # the trained policy's, from clip starts ({} off rank 0)
-    zero_action: dict[str, float]  # zero actions', from clip starts ({} off rank 0)
-
-
-def fit_lowlevel(config: LowLevelTrainConfig, clips: Sequence[Clip],
-                 latents: Sequence[np.ndarray] | None, run: RunDir, ctx: DistContext, *,
-                 provenance: dict[str, str] | None = None, progress: bool = True
-                 ) -> LowLevelFit:
-    """`train_lowlevel`'s training and evaluation in a prepared run directory
-    (`prepare_run`), without writing metrics.json."""
-    if latents is None and config.policy != "comic":
-        raise UsageError("the vmpo-latent policy needs reference latents")
-    env_config = config.env_config()
-    torch.manual_seed(config.seed)
-    learner, layout = build_learner(config)
-    env = TrackingEnv(clips, config.batch_size, env_config, latents=latents,
-                      seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
-    collector = RolloutCollector(env, learner, layout, config.vmpo.unroll, config.seed,
-                                 ctx.rank, ctx.device)
-
-    def sample(step: int) -> dict[str, torch.Tensor]:
-        if step % config.vmpo.target_update_period == 0:
-            learner.sync_target()
-        return collector.collect(step)
-
-    def policy_actor(model: VMPOLearner):
-        return lambda vectors: model.policy(vectors.to(ctx.device)).mean
-
-    def evaluate(actor) -> dict[str, float]:
-        return evaluate_from_clip_starts(actor, clips, latents, env_config, layout,
-                                         config.eval_envs)
-
-    latest: dict[str, dict[str, float]] = {}
-
-    def validate(model: VMPOLearner) -> dict[str, float]:
-        latest["eval"] = evaluate(policy_actor(model))
-        return latest["eval"]
-
-    result = train_loop(learner, callable_batches(sample), config, run, ctx,
-                        provenance=provenance, validate=validate if config.eval_every else None,
-                        progress=progress, state=collector, log_extras=collector.log_extras)
-    if not ctx.is_main:
-        return LowLevelFit(learner, result, {}, {})
     learner.eval()
     with torch.no_grad():
         # the loop's last validation pass ran on the final model if it ran any step
-        trained = latest.get("eval") or evaluate(policy_actor(learner))
-        zero = evaluate(lambda vectors: torch.zeros(len(vectors), v2020.NU))
-    return LowLevelFit(learner, result, trained, zero)
+        trained = evaluate.latest or evaluate(learner)
+        zero = evaluate.actor(lambda vectors: torch.zeros(len(vectors), v2020.NU))
+    return {**result.summary(),
+            "env_samples": result.step * config.samples_per_step * ctx.world_size,
+            **{f"eval_{k}": v for k, v in trained.items()},
+            **{f"zero_action_{k}": v for k, v in zero.items() if k != "episodes"}}
+
+
+class ClipStartEvaluation:
+    """`rollout.evaluate_from_clip_starts` of a learner's policy mean (``self(learner)``; the
+    last result is ``latest``) or of any actor (`actor`)."""
+
+    def __init__(self, config: LowLevelTrainConfig, data: LowLevelData, layout: ObservationLayout,
+                 device: torch.device):
+        self.config, self.data, self.layout, self.device = config, data, layout, device
+        self.latest: dict[str, float] = {}
+
+    def actor(self, actor) -> dict[str, float]:
+        return evaluate_from_clip_starts(actor, self.data.clips, self.data.latents,
+                                         self.config.env_config(), self.layout,
+                                         self.config.eval_envs)
+
+    def __call__(self, learner: VMPOLearner) -> dict[str, float]:
+        self.latest = self.actor(lambda vectors: learner.policy(vectors.to(self.device)).mean)
+        return self.latest
+
+
+def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: DistContext
+             ) -> tuple[VMPOLearner, LoopResult, ClipStartEvaluation]:
+    """The V-MPO training of `fit_lowlevel`: this process's environments and collector, then
+    `vmpo.update` steps through the shared loop (with exact resume of the environments).
+    Returns the learner, the loop's result and the evaluation it validated with."""
+    if data.latents is None and config.policy != "comic":
+        raise UsageError("the vmpo-latent policy needs reference latents")
+    torch.manual_seed(config.seed)
+    learner, layout = build_learner(config)
+    env = TrackingEnv(data.clips, config.batch_size, config.env_config(), latents=data.latents,
+                      seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
+    collector = RolloutCollector(env, learner, layout, config.vmpo.unroll, config.seed,
+                                 ctx.rank, ctx.device)
+    evaluate = ClipStartEvaluation(config, data, layout, ctx.device)
+    result = train_loop(
+        learner, None, config, run, ctx, provenance=data.provenance,
+        validate=evaluate if config.eval_every else None, state=collector,
+        log_extras=collector.log_extras,
+        update=lambda step, optimizer_step: update(learner, collector.collect, optimizer_step,
+                                                   step))
+    return learner, result, evaluate

@@ -1,5 +1,6 @@
-"""Networks of the low-level policy: D2RL MLPs (skip connections from the inputs to every hidden
-layer, LayerNorm on the inputs), the Gaussian tracking policies and the per-term value function.
+"""Networks of the low-level policy on the project's D2RL MLP (`mocapkit.models.mlp`: skip
+connections from the inputs to every hidden layer, LayerNorm on the inputs, ELU): the Gaussian
+tracking policies and the per-term value function.
 
 Every module reads its inputs from one observation vector, the concatenation of the
 environment's observations in ``layout`` order (`ObservationLayout`), and picks its columns.
@@ -14,7 +15,6 @@ environment's observations in ``layout`` order (`ObservationLayout`), and picks 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -22,6 +22,8 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from mocapkit.envs.observations import PROPRIOCEPTION
+from mocapkit.models.losses import gaussian_kl, inverse_softplus
+from mocapkit.models.mlp import D2RLMLP
 
 
 @dataclass(frozen=True)
@@ -46,26 +48,6 @@ class ObservationLayout:
         return [c for name in names for c in range(starts[name], starts[name] + widths[name])]
 
 
-class D2RLMLP(nn.Module):
-    """LayerNorm(x) -> ``layers`` ELU layers of ``hidden`` units, each after the first also fed
-    the normalized input x (D2RL), -> a linear output of ``output_size``."""
-
-    def __init__(self, input_size: int, hidden: int, layers: int, output_size: int):
-        super().__init__()
-        self.input_norm = nn.LayerNorm(input_size)
-        self.hidden = nn.ModuleList(
-            [nn.Linear(input_size, hidden)]
-            + [nn.Linear(hidden + input_size, hidden) for _ in range(layers - 1)])
-        self.output = nn.Linear(hidden, output_size)
-
-    def forward(self, inputs: Tensor) -> Tensor:
-        x = self.input_norm(inputs)
-        h = F.elu(self.hidden[0](x))
-        for layer in self.hidden[1:]:
-            h = F.elu(layer(torch.cat([h, x], dim=-1)))
-        return self.output(h)
-
-
 class GaussianHead(nn.Module):
     """D2RL MLP -> (mean (..., A) = tanh(.), in [-1, 1]; std (..., A) = softplus(.) + min_std),
     initialised near mean 0, std ``init_std``."""
@@ -79,7 +61,7 @@ class GaussianHead(nn.Module):
         with torch.no_grad():
             self.mlp.output.weight.mul_(0.01)
             self.mlp.output.bias.zero_()
-        self.std_offset = math.log(math.expm1(init_std - min_std))  # softplus^-1
+        self.std_offset = inverse_softplus(init_std - min_std)
 
     def forward(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
         out = self.mlp(inputs)
@@ -159,7 +141,7 @@ class ComicPolicy(nn.Module):
         mean, std = self.encode(observations)
         latent = mean if latent_noise is None else mean + std * latent_noise
         out = self.decode(observations, latent)
-        out.latent_kl = 0.5 * (mean.square() + std.square() - 1.0 - 2.0 * std.log()).sum(-1)
+        out.latent_kl = gaussian_kl(mean, std).sum(-1)
         return out
 
     def decode(self, observations: Tensor, latent: Tensor) -> PolicyOutput:

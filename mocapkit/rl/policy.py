@@ -1,4 +1,5 @@
-"""The trained low-level policy, frozen, for high-level training: `load_policy(RUN)`."""
+"""The trained low-level policy, frozen, for high-level training: `load_lowlevel(RUN)` (what
+`mocapkit.runs.load_run` returns for a ``lowlevel`` run)."""
 
 from __future__ import annotations
 
@@ -8,18 +9,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import sha256_file
 from mocapkit.rl.lowlevel import LowLevelTrainConfig, build_learner
 from mocapkit.rl.networks import ComicPolicy, ObservationLayout
 from mocapkit.train.run_dir import RunDir, load_checkpoint
+from mocapkit.train.trainer import TrainedRun
 
 
 @dataclass
-class LowLevelPolicy:
-    """A frozen low-level policy (eval mode, no gradients) and what it reads.
+class LowLevelPolicy(TrainedRun):
+    """A frozen low-level policy (``model``: eval mode, no gradients) and what it reads.
 
     ``act(observations, latent)`` -> (N, 56) actions in [-1, 1] (the Gaussian's mean, or a
     sample with ``deterministic=False``): ``observations`` maps the `observation_sizes` names
@@ -30,20 +32,15 @@ class LowLevelPolicy:
     then must be among the observations.
     """
 
-    network: nn.Module
     layout: ObservationLayout
-    config: LowLevelTrainConfig
-    provenance: dict[str, str]
-    checkpoint: Path
-    checkpoint_sha256: str
 
     @property
     def device(self) -> torch.device:
-        return next(self.network.parameters()).device
+        return next(self.model.parameters()).device
 
     @property
     def latent_size(self) -> int:
-        return self.network.latent_size
+        return self.model.latent_size
 
     @property
     def observation_sizes(self) -> dict[str, int]:
@@ -52,7 +49,7 @@ class LowLevelPolicy:
         return {name: sizes[name] for name in self._reads(with_latent=True)}
 
     def _reads(self, with_latent: bool) -> tuple[str, ...]:
-        network = self.network
+        network = self.model
         if isinstance(network, ComicPolicy):
             return network.decoder_inputs if with_latent else network.encoder_inputs + tuple(
                 n for n in network.decoder_inputs if n not in network.encoder_inputs)
@@ -64,13 +61,13 @@ class LowLevelPolicy:
             generator: torch.Generator | None = None) -> Tensor:
         vector = self._vector(observations, self._reads(with_latent=latent is not None))
         if latent is None:
-            out = self.network(vector)
+            out = self.model(vector)
         else:
             latent = torch.as_tensor(latent, dtype=torch.float32, device=self.device)
             if latent.shape != (len(vector), self.latent_size):
                 raise UsageError(f"latent must be ({len(vector)}, {self.latent_size}), got "
                                  f"{tuple(latent.shape)}")
-            out = self.network.decode(vector, latent)
+            out = self.model.decode(vector, latent)
         if deterministic:
             return out.mean
         noise = torch.randn(out.mean.shape, generator=generator).to(self.device)
@@ -96,7 +93,7 @@ class LowLevelPolicy:
         return torch.cat(parts, dim=-1).to(self.device)
 
 
-def load_policy(run: str | Path, device: str | torch.device = "cpu") -> LowLevelPolicy:
+def load_lowlevel(run: str | Path, device: str | torch.device = "cpu") -> LowLevelPolicy:
     """The low-level policy of ``RUN/checkpoints/final.pt`` (a `train lowlevel` run)."""
     run_dir = RunDir(run)
     config = run_dir.read_config(LowLevelTrainConfig)
@@ -105,5 +102,5 @@ def load_policy(run: str | Path, device: str | torch.device = "cpu") -> LowLevel
     learner, layout = build_learner(config)
     learner.load_state_dict(state["model"])
     network = learner.policy.to(device).eval().requires_grad_(False)
-    return LowLevelPolicy(network, layout, config, dict(state.get("provenance", {})), path,
-                          sha256_file(path))
+    return LowLevelPolicy(network, config, dict(state.get("provenance", {})), path,
+                          sha256_file(path), layout)

@@ -21,7 +21,8 @@ One update on a batch of unrolls (T steps x N trajectories, acted by the *target
 eta, alpha_mu and alpha_sigma are softplus(raw) + 1e-8 (`Duals`): positive whatever the
 optimiser does; their raw parameters may learn at ``dual_lr_scale`` times the learning rate.
 The target policy (pi_old, which acts) is a frozen copy of the online policy, refreshed every
-``target_update_period`` updates (`VMPOLearner.sync_target`).
+``target_update_period`` updates (`VMPOLearner.sync_target`). `update` is one whole update, in
+the order it happens.
 """
 
 from __future__ import annotations
@@ -29,10 +30,13 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
+
+from mocapkit.models.losses import inverse_softplus
 
 DUAL_FLOOR = 1e-8
 
@@ -126,17 +130,13 @@ def gaussian_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
 
 
 # -- the learner -------------------------------------------------------------------------------
-def _inverse_softplus(value: float) -> float:
-    return math.log(math.expm1(value))
-
-
 class Duals(nn.Module):
     """The temperature eta and the KL multipliers alpha_mu, alpha_sigma: softplus(raw) + 1e-8."""
 
     def __init__(self, eta: float, alpha_mu: float, alpha_sigma: float):
         super().__init__()
         self.raw = nn.Parameter(torch.tensor(
-            [_inverse_softplus(eta), _inverse_softplus(alpha_mu), _inverse_softplus(alpha_sigma)]))
+            [inverse_softplus(eta), inverse_softplus(alpha_mu), inverse_softplus(alpha_sigma)]))
 
     def forward(self) -> tuple[Tensor, Tensor, Tensor]:
         eta, alpha_mu, alpha_sigma = F.softplus(self.raw) + DUAL_FLOOR
@@ -145,7 +145,7 @@ class Duals(nn.Module):
 
 class VMPOLearner(nn.Module):
     """Online policy and value networks, the duals and the frozen target policy; ``loss(batch)``
-    is one V-MPO update's loss (`mocapkit.train.loop.train_loop` minimises it).
+    is one V-MPO update's loss (`update` minimizes it through the shared training loop).
 
     ``batch`` (tensors; T = unroll, N = trajectories, D = observation vector, A = 56):
       observations (T + 1, N, D); actions (T, N, A) as sampled (before clipping to [-1, 1]);
@@ -174,49 +174,73 @@ class VMPOLearner(nn.Module):
         return [{"params": networks},
                 {"params": list(self.duals.parameters()), "lr_scale": self.config.dual_lr_scale}]
 
-    def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        config = self.config
-        observations, actions = batch["observations"], batch["actions"]
-        values = self.value(observations)  # (T + 1, N, K)
+    def advantages(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(value errors G - V(s) (T, N, K) with gradient into V, advantages (T N,) = their sum
+        over reward terms, detached), G the `bootstrapped_returns`."""
+        values = self.value(batch["observations"])  # (T + 1, N, K)
         with torch.no_grad():
             final_values = torch.zeros_like(values[:-1]).flatten(0, 1)
             if len(batch["final_index"]):
                 final_values[batch["final_index"]] = self.value(batch["final_observations"])
             returns = bootstrapped_returns(batch["reward_terms"], values.detach(),
                                            batch["terminated"], batch["truncated"],
-                                           final_values.view_as(values[:-1]), config.gamma)
+                                           final_values.view_as(values[:-1]),
+                                           self.config.gamma)
         value_error = returns - values[:-1]
-        value_loss = 0.5 * value_error.square().sum(-1).mean()
-        advantages = value_error.detach().sum(-1).flatten()  # (T N,)
+        return value_error, value_error.detach().sum(-1).flatten()
 
+    def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """advantages -> policy and value losses -> dual (temperature and KL) losses."""
+        config = self.config
+        value_error, advantages = self.advantages(batch)
+        value_loss = 0.5 * value_error.square().sum(-1).mean()
         eta, alpha_mu, alpha_sigma = self.duals()
-        out = self.policy(observations[:-1], batch.get("latent_noise"))
+        out = self.policy(batch["observations"][:-1], batch.get("latent_noise"))
         mean, std = out.mean.flatten(0, 1), out.std.flatten(0, 1)
         old_mean = batch["target_mean"].flatten(0, 1)
         old_std = batch["target_std"].flatten(0, 1)
-        flat_actions = actions.flatten(0, 1)
+        actions = batch["actions"].flatten(0, 1)
         weights, top = advantage_weights(advantages, eta, config.top_fraction)
-        log_likelihood = (gaussian_log_prob(flat_actions, mean, old_std)
-                          + gaussian_log_prob(flat_actions, old_mean, std))
+        log_likelihood = (gaussian_log_prob(actions, mean, old_std)
+                          + gaussian_log_prob(actions, old_mean, std))
         policy_loss = -(weights * log_likelihood).sum()
-        eta_loss = temperature_loss(advantages[top], eta, config.epsilon_eta)
 
+        eta_loss = temperature_loss(advantages[top], eta, config.epsilon_eta)
         kl_mean, kl_std = decoupled_gaussian_kl(old_mean, old_std, mean, std)
         kl_mean, kl_std = kl_mean.mean(), kl_std.mean()
         kl_loss = (alpha_loss(alpha_mu, kl_mean, config.epsilon_alpha_mu)
                    + alpha_loss(alpha_sigma, kl_std, config.epsilon_alpha_sigma))
 
         loss = policy_loss + eta_loss + kl_loss + value_loss
-        terms = {"policy_loss": policy_loss.detach(), "temperature_loss": eta_loss.detach(),
-                 "kl_loss": kl_loss.detach(), "value_loss": value_loss.detach(),
-                 "eta": eta.detach(), "alpha_mu": alpha_mu.detach(),
-                 "alpha_sigma": alpha_sigma.detach(), "kl_mean": kl_mean.detach(),
-                 "kl_std": kl_std.detach(), "action_std": std.detach().mean(),
-                 "advantage_std": advantages.std(),
+        terms = {"policy_loss": policy_loss, "temperature_loss": eta_loss, "kl_loss": kl_loss,
+                 "value_loss": value_loss, "eta": eta, "alpha_mu": alpha_mu,
+                 "alpha_sigma": alpha_sigma, "kl_mean": kl_mean, "kl_std": kl_std,
+                 "action_std": std.mean(), "advantage_std": advantages.std(),
                  "reward_per_step": batch["reward_terms"].sum(-1).mean()}
+        terms = {name: value.detach() for name, value in terms.items()}
         if out.latent_kl is not None:
             latent_kl = out.latent_kl.mean()
             loss = loss + config.latent_kl_weight * latent_kl
             terms["latent_kl"] = latent_kl.detach()
         terms["loss"] = loss
         return terms
+
+
+Collect = Callable[[int], dict[str, Tensor]]
+"""Update index -> one unroll batch acted by the target policy (`rollout.RolloutCollector`)."""
+OptimizerStep = Callable[[dict[str, Tensor]], dict[str, Tensor]]
+"""The training loop's step: batch -> the learner's loss terms, after backward and Adam."""
+
+
+def update(learner: VMPOLearner, collect: Collect, optimizer_step: OptimizerStep, step: int
+           ) -> dict[str, Tensor]:
+    """V-MPO update number ``step``, in order: collect an unroll with the target policy;
+    advantages, policy / value losses and dual losses (`VMPOLearner.loss`, inside the
+    optimizer step so that DDP averages the gradients); the optimizer step; and every
+    ``target_update_period`` updates the target-policy refresh that the next unrolls act
+    with."""
+    batch = collect(step)
+    terms = optimizer_step(batch)
+    if (step + 1) % learner.config.target_update_period == 0:
+        learner.sync_target()
+    return terms

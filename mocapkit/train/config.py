@@ -4,7 +4,7 @@ Every trainer's config derives from `TrainConfig` (the fields the ``train`` comm
 ``--steps --batch-size --lr --seed --device``, and ``--val-clips`` where a trainer splits its
 data) and nests its model config. A run writes the resolved config as ``RUN/config.json``
 (`config_to_dict`, with a ``kind`` tag); `config_from_dict` rebuilds the dataclass and rejects
-unknown keys.
+unknown keys (`mocapkit.runs` maps every ``kind`` to its class).
 """
 
 from __future__ import annotations
@@ -75,16 +75,6 @@ class PriorTrainConfig(TrainConfig):
     kind: typing.ClassVar[str] = "prior"
 
 
-CONFIG_KINDS: dict[str, type] = {cls.kind: cls for cls in (VAETrainConfig, PriorTrainConfig)}
-"""``kind`` tag of config.json -> config class; later trainers register theirs here."""
-
-
-def register_config(cls: type) -> type:
-    """Class decorator adding a trainer config class to `CONFIG_KINDS` under ``cls.kind``."""
-    CONFIG_KINDS[cls.kind] = cls
-    return cls
-
-
 def config_to_dict(config: Any) -> dict[str, Any]:
     """The resolved config as JSON-ready data, with its ``kind`` at the top level."""
     data = dataclasses.asdict(config)
@@ -97,16 +87,12 @@ RENAMED_SETTINGS = {"torch_threads": "threads"}
 still load."""
 
 
-def config_from_dict(data: dict[str, Any], cls: type | None = None) -> Any:
-    """Rebuild a config dataclass (``cls`` or the one named by ``data["kind"]``)."""
+def config_from_dict(data: dict[str, Any], cls: type) -> Any:
+    """Rebuild the config dataclass ``cls`` from its JSON form (``data["kind"]`` must match)."""
     data = {RENAMED_SETTINGS.get(key, key): value for key, value in data.items()}
     kind = data.pop("kind", None)
-    if cls is None:
-        if kind not in CONFIG_KINDS:
-            raise UsageError(f"unknown config kind {kind!r} (known: {sorted(CONFIG_KINDS)})")
-        cls = CONFIG_KINDS[kind]
-    elif kind is not None and kind != cls.kind:
-        raise UsageError(f"config is for {kind!r}, expected {cls.kind!r}")
+    if kind is not None and kind != cls.kind:
+        raise UsageError(f"the run is a {kind} run, not a {cls.kind} run")
     return _build(cls, data)
 
 

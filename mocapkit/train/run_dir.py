@@ -71,7 +71,7 @@ class RunDir:
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.config_path, config_to_dict(config))
 
-    def read_config(self, cls: type | None = None) -> Any:
+    def read_config(self, cls: type) -> Any:
         if not self.config_path.exists():
             raise UsageError(f"{self.path}: not a run directory (no config.json)")
         return config_from_dict(read_json(self.config_path), cls)
