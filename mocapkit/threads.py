@@ -2,8 +2,8 @@
 
 OpenMP threads spin while they wait for each other. Alone on a machine that is the fastest
 setting, but beside another busy process a 2-thread torch job crawls (one of its threads is
-descheduled and the other spins: measured 5-13x slower on 2 cores), while 1 thread keeps its
-speed. So, unless ``--threads N`` (or ``MOCAPKIT_THREADS``) fixes the count:
+descheduled and the other spins; `benchmarks/under_load.py` measures it), while 1 thread keeps
+its speed. So, unless ``--threads N`` (or ``MOCAPKIT_THREADS``) fixes the count:
 
 * small work (single samples, small batches: acting, BC and SAC updates) uses 1 thread, where
   more threads do not pay for their synchronisation;

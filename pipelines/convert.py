@@ -23,6 +23,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from mocapkit import __version__
+from mocapkit.checks import above, at_least, check_fields
 from mocapkit.clip import Clip
 from mocapkit.errors import InputError, MocapkitError, UsageError
 from mocapkit.fileio import sha256_file, sha256_json
@@ -58,6 +59,10 @@ class ConvertConfig:
     partition: tuple[int, int] = (1, 1)
     strict: bool = False
     shard_bytes: int = DEFAULT_SHARD_BYTES
+
+    def __post_init__(self) -> None:
+        check_fields(self, dt=above(0.0), source_fps=above(0.0), workers=at_least(1),
+                     shard_bytes=at_least(1))
 
     def clip_settings(self) -> dict:
         """The settings that change a converted clip (part of its cache key)."""

@@ -25,6 +25,48 @@ BUNDLED_AMC, BUNDLED_ASF = cmu.bundled_clip()
 UNIT_M = 0.0254 / 0.45
 
 
+def bone_rotations(skeleton, motion) -> dict[str, Rotation]:
+    """Per bone (and ``"root"``), its world-aligned rotation W (N frames) in the ASF's global
+    frame: W(root) = C·M·C⁻¹ of the root channels, W(b) = W(parent)·C_b·M_b·C_b⁻¹."""
+    index = motion.column_index()
+    num_frames = motion.num_frames
+
+    def local(bone: str) -> Rotation:
+        dofs = [d for d in skeleton.channels(bone)
+                if d in cmu.ROTATION_DOFS and f"{bone}.{d}" in index]
+        if not dofs:
+            return Rotation.identity(num_frames)
+        angles = motion.values[:, [index[f"{bone}.{d}"] for d in dofs]]
+        moved = Rotation.from_euler("".join(d[1] for d in dofs), angles, degrees=motion.degrees)
+        axis = Rotation.from_matrix(skeleton.axis_matrix(bone))
+        return axis * moved * axis.inv()
+
+    world = {"root": local("root")}
+    for bone in skeleton.topological_order():
+        world[bone] = world[skeleton.bones[bone].parent] * local(bone)
+    return world
+
+
+def bone_end_positions(skeleton, motion) -> dict[str, np.ndarray]:
+    """The ASF's own forward kinematics, the oracle of the limb-direction tests: per bone the
+    (N, 3) world position of its end point, metres, in the ASF's global frame (Y up);
+    ``"root"``: the root position. A bone starts where its parent ends; its end is start +
+    W(b)·direction·length."""
+    index = motion.column_index()
+    translation = np.zeros((motion.num_frames, 3))
+    for axis, name in enumerate(("tx", "ty", "tz")):
+        if f"root.{name}" in index:
+            translation[:, axis] = motion.values[:, index[f"root.{name}"]]
+    rotations = bone_rotations(skeleton, motion)
+    unit = skeleton.length_unit_m
+    ends = {"root": (translation + skeleton.root_position) * unit}
+    for bone in skeleton.topological_order():
+        info = skeleton.bones[bone]
+        ends[bone] = ends[info.parent] + rotations[bone].apply(
+            info.direction * info.length * unit)
+    return ends
+
+
 @pytest.fixture(scope="module")
 def skeleton() -> cmu.AsfSkeleton:
     return cmu.read_asf(BUNDLED_ASF)
@@ -210,7 +252,7 @@ def test_tiny_skeleton_in_radians_with_short_lines(tmp_path):
     layout = [("root", skeleton.root_order), ("a", ("rx",)), ("b", ("ry", "rz"))]
     assert cmu._parse_regular(data, data.index(b"\n1\n") + 1, len(data) - 1, layout)
     # forward kinematics: root R = Rx·Ry·Rz (order RZ RY RX), then a (rx), then b (ry, rz)
-    ends = cmu.bone_end_positions(skeleton, motion)
+    ends = bone_end_positions(skeleton, motion)
     root = Rotation.from_euler("zyx", values[:, [3, 4, 5]])
     a = root * Rotation.from_euler("x", values[:, 6:7])
     b = a * Rotation.from_euler("yz", values[:, 7:9])
@@ -350,7 +392,7 @@ def limb_angles(source: cmu.SourceMotion, clip_asf_angles: bool) -> dict[str, np
         for j, name in enumerate(v2020.JOINT_NAMES):
             values[:, index[f"{name[:-2]}.{name[-2:]}"]] = np.degrees(retargeted.qpos[:, 7 + j])
     sampled = cmu.AmcMotion(motion.path, values, motion.columns, motion.frame_numbers[frames])
-    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in cmu.bone_end_positions(skeleton, sampled).items()}
+    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in bone_end_positions(skeleton, sampled).items()}
     bodies = motion_arrays.motion_arrays(retargeted.qpos, dt)["body_positions"]
     bodies = bodies.reshape(len(frames), -1, 3)
     position = {name: bodies[:, i] for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}
@@ -415,7 +457,7 @@ def test_reexpressed_bones_keep_the_asf_pose(tmp_path, skeleton):
     for side in "lr":
         femur = np.stack([hinge(f"{side}femur{a}") for a in ("rx", "ry", "rz")], axis=1)
         assert np.abs(femur - source.data.motion.channel(f"{side}femur")).max() > 1.0
-    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in cmu.bone_end_positions(
+    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in bone_end_positions(
         changed, source.data.motion).items()}
     bodies = motion_arrays.motion_arrays(qpos, 0.005)["body_positions"].reshape(4, -1, 3)
     at = {name: bodies[:, i] for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}

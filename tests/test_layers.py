@@ -9,9 +9,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 LAYERS: list[tuple[str, ...]] = [
-    ("mocapkit", "mocapkit.errors", "mocapkit.fileio", "mocapkit.clip", "mocapkit.provenance",
-     "mocapkit.normalization", "mocapkit.outputs", "mocapkit.interrupts", "mocapkit.threads",
-     "mocapkit.progress"),
+    ("mocapkit", "mocapkit.errors", "mocapkit.checks", "mocapkit.fileio", "mocapkit.clip",
+     "mocapkit.provenance", "mocapkit.normalization", "mocapkit.outputs", "mocapkit.interrupts",
+     "mocapkit.threads", "mocapkit.progress"),
     ("mocapkit.kinematics",),
     ("mocapkit.sources",),
     ("mocapkit.retarget",),

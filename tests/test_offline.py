@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -216,8 +217,9 @@ def test_offline_steps_respect_episode_boundaries(kitchen):
                                           clip.arrays["actions"][t].astype(np.float32))
             assert (batch["clip"][row], batch["step"][row]) == (index, t)
             row += 1
-    futures = steps.episode_futures(1)
+    futures, mask = steps.episode_futures(1)
     torch.testing.assert_close(futures, batch["future"][12:], rtol=0, atol=0)
+    torch.testing.assert_close(mask, batch["future_mask"][12:], rtol=0, atol=0)
 
 
 def test_split_steps_and_the_shared_batch_source(antmaze):
@@ -252,13 +254,15 @@ def test_encode_shapes_determinism_and_rebuild(kitchen):
     assert (bc_config("antmaze").model.latent_dim, bc_config("antmaze").model.history) == (8, 1)
     model = build_bc_model(config, kitchen)
     batch = OfflineSteps(kitchen, 4, 5).batch(np.arange(6))
-    mean, std = model.encode(batch["future"])
+    mean, std = model.encode(batch["future"], batch["future_mask"])
     assert mean.shape == std.shape == (6, 10) and bool((std > 0).all())
-    torch.testing.assert_close(model.encode(batch["future"])[0], mean, rtol=0, atol=0)
+    torch.testing.assert_close(model.encode(batch["future"], batch["future_mask"])[0], mean,
+                               rtol=0, atol=0)
     latent = torch.tanh(mean)
     assert model.act(batch["history"], latent).shape == (6, 9)
     twin = build_bc_model(config, kitchen)  # same seed, same weights
-    torch.testing.assert_close(twin.encode(batch["future"])[0], mean, rtol=0, atol=0)
+    torch.testing.assert_close(twin.encode(batch["future"], batch["future_mask"])[0], mean,
+                               rtol=0, atol=0)
     # the resolved config survives config.json; with the state dict it rebuilds the model
     resolved = resolve_bc_config(config, kitchen)
     assert (resolved.model.observation_dim, resolved.model.action_dim) == (59, 9)
@@ -269,10 +273,20 @@ def test_encode_shapes_determinism_and_rebuild(kitchen):
     torch.testing.assert_close(rebuilt.act(batch["history"], latent),
                                model.act(batch["history"], latent), rtol=0, atol=0)
     other = build_bc_model(bc_config("kitchen", seed=1), kitchen)
-    assert not torch.equal(other.encode(batch["future"])[0], mean)
-    # the inputs are the observation field only (59 per frame), no goals
+    assert not torch.equal(other.encode(batch["future"], batch["future_mask"])[0], mean)
+    # the inputs are the observation field only (59 per frame), no goals; the encoder also
+    # sees which of the 5 future observations are real (padding repeats the last one)
     assert model.policy.hidden[0].in_features == 4 * 59 + 10
-    assert model.encoder.hidden[0].in_features == 5 * 59
+    assert model.encoder.hidden[0].in_features == 5 * 59 + 5
+    padded = batch["future_mask"].clone()
+    padded[:, -2:] = False
+    assert not torch.equal(model.encode(batch["future"], padded)[0],
+                           model.encode(batch["future"], batch["future_mask"])[0])
+    legacy = OfflineBC(dataclasses.replace(resolve_bc_config(config, kitchen).model,
+                                           future_mask=False))
+    assert legacy.encoder.hidden[0].in_features == 5 * 59  # runs made before the mask input
+    assert torch.equal(legacy.encode(batch["future"], padded)[0],
+                       legacy.encode(batch["future"])[0])
     with pytest.raises(UsageError):
         bc_config("hopper")
 
@@ -300,7 +314,7 @@ def test_bc_loss_decreases_and_validation_errors(antmaze):
     assert errors["action_error_zero"] == pytest.approx(
         float(np.linalg.norm(actions["actions"].numpy(), axis=1).mean()), rel=1e-5)
     with torch.no_grad():
-        mean, _ = model.encode(actions["future"])
+        mean, _ = model.encode(actions["future"], actions["future_mask"])
         predicted = model.act(actions["history"], torch.tanh(mean)).numpy()
     assert errors["action_error"] == pytest.approx(
         float(np.linalg.norm(predicted - actions["actions"].numpy(), axis=1).mean()), rel=1e-5)
@@ -356,7 +370,7 @@ def test_rollout_in_the_real_antmaze(antmaze):
     steps = OfflineSteps(antmaze, 1, 5)
     latents = ReenactmentLatents(model, steps, clips=[2])
     with torch.no_grad():
-        expected = torch.tanh(model.encode(steps.episode_futures(2))[0]).numpy()
+        expected = torch.tanh(model.encode(*steps.episode_futures(2))[0]).numpy()
     np.testing.assert_array_equal(latents(0, 3, None), expected[3])
     np.testing.assert_array_equal(latents(1, 99, None), expected[29])  # held after the end
     policy = numpy_policy(model)

@@ -143,7 +143,7 @@ def test_encode_shapes_values_and_provenance(latents, bc_run, antmaze):
         clip = encoded.read_clip(clip_id)
         assert clip.arrays["mean"].shape == (30, 8) and clip.arrays["std"].dtype == np.float32
         with torch.no_grad():  # the encoder over the next 5 observations, eval mode
-            mean, std = trained.model.encode(steps.episode_futures(index))
+            mean, std = trained.model.encode(*steps.episode_futures(index))
         np.testing.assert_array_equal(clip.arrays["mean"], mean.numpy())
         np.testing.assert_array_equal(clip.arrays["std"], std.numpy())
         np.testing.assert_array_equal(clip.arrays["latent"], torch.tanh(mean).numpy())

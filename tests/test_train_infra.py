@@ -8,6 +8,7 @@ import dataclasses
 import csv
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from torch import nn
 
 from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.models.prior import PriorConfig
+from mocapkit.offline.models import BCTrainConfig
+from mocapkit.rl.vmpo import VMPOConfig
 from mocapkit.models.vae import VAEConfig
 from mocapkit import provenance
 from mocapkit.train.config import (
@@ -385,3 +388,29 @@ def test_two_process_gloo_run_synchronises_gradients(tmp_path):
     state = load_checkpoint(tmp_path / "ddp" / "checkpoints" / "final.pt")
     assert state["step"] == 8
     assert len(read_log(tmp_path / "ddp")) == 2
+
+
+@pytest.mark.parametrize("build, message", [
+    (lambda: VAETrainConfig(steps=0), "VAETrainConfig.steps = 0: must be >= 1"),
+    (lambda: VAETrainConfig(device="gpu"), "VAETrainConfig.device = 'gpu': must be one of"),
+    (lambda: replace_config(VAETrainConfig(), **{"model.kernel_size": 4}),
+     "VAEConfig.kernel_size = 4: must be an odd number >= 1"),
+    (lambda: PriorConfig(d_model=10, num_heads=3), "d_model = 10: must be a multiple"),
+    (lambda: PriorTrainConfig(lr=float("nan")), "PriorTrainConfig.lr = nan: must be > 0.0"),
+    (lambda: VMPOConfig(gamma=1.5),
+     "VMPOConfig.gamma = 1.5: must be in (0.0, 1.0]"),
+    (lambda: BCTrainConfig(env="hopper"),
+     "BCTrainConfig.env = 'hopper': must be one of 'antmaze', 'kitchen'"),
+])
+def test_configs_validate_themselves(build, message):
+    with pytest.raises(UsageError, match=re.escape(message)):
+        build()
+
+
+def test_a_bad_setting_is_a_usage_error_before_any_work(tmp_path):
+    from cli_helpers import invoke, one_line
+
+    result = invoke("train", "vae", "--data", tmp_path / "missing", "--out", tmp_path / "run",
+                    "--device", "gpu", code=2)
+    assert "VAETrainConfig.device = 'gpu'" in one_line(result)
+    assert not (tmp_path / "run").exists()

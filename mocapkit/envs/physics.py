@@ -7,9 +7,10 @@ the gyro) belongs to the new state; see `HumanoidBatch.step` for the acceleratio
 Resets run ``mj_resetData``, set qpos and qvel, then ``mj_forward`` with actuation disabled
 (dm_control's ``reset_context``). Trajectories are bit-identical to dm_control's.
 
-Measured here (2 cores): a thread pool over the MjData instances gave no speed-up and
-`mujoco.rollout` (2 threads, restarted from copied states every control step) was slower than
-this serial loop, so there is no threading; scale out with processes.
+Stepping is a serial loop over the MjData instances: a thread pool over them and
+`mujoco.rollout` (restarted from copied states every control step) were no faster on a 2-core
+machine (`benchmarks/tracking_env.py` times this loop), so there is no threading; scale out
+with processes.
 """
 
 from __future__ import annotations

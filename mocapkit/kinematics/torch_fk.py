@@ -7,15 +7,14 @@ offsets (``body_pos``), rest orientations (``body_quat``) and up to three hinges
 (``jnt_axis``, angles relative to ``qpos0``, rotating about the anchor ``jnt_pos``). Every
 leading dimension is a batch dimension, so (B, T) windows go through in one call.
 
-Cost (2 CPU threads, float32, 128 x 256 frames, quiet machine): ~50 ms forward, ~130 ms
-forward + backward (1 thread: ~75 / ~225 ms). To get there the layer works on "structure of
-arrays" tensors, (component, body, frame), so every op is one contiguous elementwise kernel; the
-local rotations of all bodies are computed at once in closed form (V2020's hinges are, per body,
-a subsequence of the ASF order rz, ry, rx); only the composition with the parent loops, once per
-*tree level* (10 levels); and the backward is analytic (`_ForwardKinematics`): each hinge's
-gradient is its world axis dotted with the moment of the position/orientation gradients of its
-subtree about its anchor, accumulated level by level (autograd through the same forward: ~1.5x
-slower and far more ops).
+For speed (`benchmarks/train.py` times it: ``fk_forward_backward_ms``) the layer works on
+"structure of arrays" tensors, (component, body, frame), so every op is one contiguous
+elementwise kernel; the local rotations of all bodies are computed at once in closed form
+(V2020's hinges are, per body, a subsequence of the ASF order rz, ry, rx); only the composition
+with the parent loops, once per *tree level* (10 levels); and the backward is analytic
+(`_ForwardKinematics`): each hinge's gradient is its world axis dotted with the moment of the
+position/orientation gradients of its subtree about its anchor, accumulated level by level
+(far fewer ops than autograd through the same forward).
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from mocapkit.checks import at_least, between, check_fields
+from mocapkit.errors import UsageError
 from mocapkit.models.losses import masked_mean
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -45,6 +47,15 @@ class PriorConfig:
     entropy_weight: float = 0.2
     min_log_std: float = -7.0
     max_log_std: float = 2.0
+
+    def __post_init__(self) -> None:
+        check_fields(self, latent_dim=at_least(1), d_model=at_least(1), num_layers=at_least(1),
+                     num_heads=at_least(1), num_components=at_least(1), seq_len=at_least(1),
+                     mlp_ratio=at_least(1), dropout=between(0.0, 1.0),
+                     entropy_weight=at_least(0.0))
+        if self.d_model % self.num_heads:
+            raise UsageError(f"PriorConfig.d_model = {self.d_model}: must be a multiple of "
+                             f"num_heads = {self.num_heads}")
 
 
 def offline_prior_config(latent_dim: int) -> PriorConfig:

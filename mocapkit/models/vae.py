@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from mocapkit.checks import Rule, above, at_least, check_fields
 from mocapkit.kinematics.torch_fk import V2020ForwardKinematics, quat_angle, quat_conj, quat_rotate
 from mocapkit.models.losses import gaussian_kl, masked_mean
 from mocapkit.kinematics.motion_arrays import VAE_FEATURES_SPEC
@@ -54,6 +55,13 @@ class VAEConfig:
     kernel_size: int = 3
     kl_weight: float = 0.2
     dt: float = 0.03  # s per frame, for integrating velocities
+
+    def __post_init__(self) -> None:
+        check_fields(self, num_features=at_least(1), channels=at_least(1),
+                     latent_dim=at_least(1), num_res_blocks=at_least(0),
+                     kernel_size=Rule(lambda k: isinstance(k, int) and k >= 1 and k % 2 == 1,
+                                      "an odd number >= 1"),
+                     kl_weight=at_least(0.0), dt=above(0.0))
 
 
 class ResidualBlock(nn.Module):

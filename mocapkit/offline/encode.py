@@ -62,7 +62,7 @@ def encode_offline(trained, dataset: str | Path | Dataset, out: str | Path, *,
                        provenance=latent_provenance(source, trained.run, "bc",
                                                     trained.checkpoint_sha256)) as writer:
         for index, entry in enumerate(source.clips):
-            arrays = _encode_episode(model, steps.episode_futures(index), device)
+            arrays = _encode_episode(model, *steps.episode_futures(index), device)
             writer.add(Clip(entry.id, entry.dt, arrays,
                             source={"format": "latent", "source_clip": entry.id,
                                     "source_sha256": entry.source_sha256},
@@ -73,11 +73,12 @@ def encode_offline(trained, dataset: str | Path | Dataset, out: str | Path, *,
 
 
 @torch.no_grad()
-def _encode_episode(model: OfflineBC, futures: torch.Tensor, device: torch.device
-                    ) -> dict[str, np.ndarray]:
-    """(T, F, D) future observations -> ``mean``, ``std`` (pre-tanh) and ``latent`` =
-    tanh(mean), each (T, Z) float32."""
-    parts = [model.encode(futures[first:first + ENCODE_BATCH].to(device))
+def _encode_episode(model: OfflineBC, futures: torch.Tensor, mask: torch.Tensor,
+                    device: torch.device) -> dict[str, np.ndarray]:
+    """(T, F, D) future observations and their (T, F) mask -> ``mean``, ``std`` (pre-tanh) and
+    ``latent`` = tanh(mean), each (T, Z) float32."""
+    parts = [model.encode(futures[first:first + ENCODE_BATCH].to(device),
+                          mask[first:first + ENCODE_BATCH].to(device))
              for first in range(0, len(futures), ENCODE_BATCH)]
     dim = model.config.latent_dim
     mean = torch.cat([m for m, _ in parts]) if parts else torch.zeros(0, dim)

@@ -1,8 +1,10 @@
 """The jointly trained encoder + behaviour-cloning policy of the offline experiments (C.6).
 
 The encoder q(z | s_{t+1..t+5}) maps the next F = 5 observations (the ``observation`` field
-only, normalized with the dataset statistics, flattened) to a diagonal Gaussian latent (8-d
-AntMaze, 10-d Kitchen) through a 2 x 256 MLP. The policy pi(s, tanh z) is a 4 x 256 ReLU MLP
+only, normalized with the dataset statistics, flattened) and their mask (which of them are real:
+past an episode's end its last observation is repeated) to a diagonal Gaussian latent (8-d
+AntMaze, 10-d Kitchen) through a 2 x 256 MLP. Runs made before the mask was an input
+(``future_mask`` false in their config) load and encode as they did. The policy pi(s, tanh z) is a 4 x 256 ReLU MLP
 over the current observation (Kitchen: the current and last 3, stacked) and the squashed latent,
 with D2RL skip connections (every hidden layer after the first also sees the input); it outputs
 the action. As for the motion VAE, latents live in tanh space: ``encode`` returns the pre-tanh
@@ -22,11 +24,13 @@ from __future__ import annotations
 
 import typing
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from mocapkit.checks import at_least, check_fields, one_of
 from mocapkit.errors import UsageError
 from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.models.losses import gaussian_kl
@@ -36,6 +40,7 @@ from mocapkit.shards.dataset import Dataset
 from mocapkit.train.config import TrainConfig, replace_config
 
 _LOG_STD_RANGE = (-10.0, 2.0)
+BC_ENVS = ("antmaze", "kitchen")
 
 
 @dataclass
@@ -53,6 +58,16 @@ class BCModelConfig:
     encoder_hidden: int = 256
     encoder_layers: int = 2
     kl_weight: float = 1e-3
+    future_mask: bool = True  # the encoder also sees which future observations are real
+
+    LEGACY_DEFAULTS: typing.ClassVar[dict[str, Any]] = {"future_mask": False}
+    """Values of settings that config.json files written before them lack."""
+
+    def __post_init__(self) -> None:
+        check_fields(self, observation_dim=at_least(0), action_dim=at_least(0),
+                     latent_dim=at_least(1), history=at_least(1), future=at_least(1),
+                     hidden=at_least(1), layers=at_least(1), encoder_hidden=at_least(1),
+                     encoder_layers=at_least(1), kl_weight=at_least(0.0))
 
 
 @dataclass
@@ -68,6 +83,10 @@ class BCTrainConfig(TrainConfig):
     model: BCModelConfig = field(default_factory=BCModelConfig)
 
     kind: typing.ClassVar[str] = "bc"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_fields(self, env=one_of(*BC_ENVS))
 
 
 @dataclass
@@ -127,7 +146,8 @@ class OfflineBC(nn.Module):
         dim = config.observation_dim
         self.register_buffer("observation_mean", torch.zeros(dim))
         self.register_buffer("observation_std", torch.ones(dim))
-        self.encoder = D2RLMLP(config.future * dim, config.encoder_hidden,
+        mask_inputs = config.future if config.future_mask else 0
+        self.encoder = D2RLMLP(config.future * dim + mask_inputs, config.encoder_hidden,
                                config.encoder_layers, 2 * config.latent_dim, activation="relu",
                                input_norm=False)
         self.policy = D2RLMLP(config.history * dim + config.latent_dim, config.hidden,
@@ -143,10 +163,17 @@ class OfflineBC(nn.Module):
     def _normalize(self, observations: Tensor) -> Tensor:
         return (observations - self.observation_mean) / self.observation_std
 
-    def encode(self, future_observations: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, F, D) raw next observations -> posterior (mean, std), each (B, latent_dim),
-        pre-tanh. Deterministic; the latent of a step is tanh(mean)."""
+    def encode(self, future_observations: Tensor, future_mask: Tensor | None = None
+               ) -> tuple[Tensor, Tensor]:
+        """(B, F, D) raw next observations and their (B, F) bool mask (None: all real) ->
+        posterior (mean, std), each (B, latent_dim), pre-tanh. Deterministic; the latent of a
+        step is tanh(mean)."""
         flat = self._normalize(future_observations).flatten(-2)
+        if self.config.future_mask:
+            if future_mask is None:
+                future_mask = torch.ones(flat.shape[:-1] + (self.config.future,),
+                                         dtype=torch.bool, device=flat.device)
+            flat = torch.cat([flat, future_mask.to(flat.dtype)], -1)
         mean, log_std = self.encoder(flat).chunk(2, -1)
         return mean, log_std.clamp(*_LOG_STD_RANGE).exp()
 
@@ -159,7 +186,7 @@ class OfflineBC(nn.Module):
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Terms on an `OfflineSteps` batch: ``loss`` (to minimise), ``bc``, ``kl`` and
         ``action_error`` (mean ||pi(s, tanh z) - a||, detached)."""
-        mean, std = self.encode(batch["future"])
+        mean, std = self.encode(batch["future"], batch["future_mask"])
         z = mean + std * torch.randn_like(std)
         error = self.act(batch["history"], torch.tanh(z)) - batch["actions"]
         bc = error.square().sum(-1).mean()
@@ -190,7 +217,7 @@ def action_errors(model: OfflineBC, steps, batch_size: int = 4096) -> dict[str, 
     for first in range(0, len(steps), batch_size):
         batch = steps.batch(np.arange(first, min(first + batch_size, len(steps))))
         batch = {k: v.to(device) for k, v in batch.items()}
-        mean, _ = model.encode(batch["future"])
+        mean, _ = model.encode(batch["future"], batch["future_mask"])
         error = model.act(batch["history"], torch.tanh(mean)) - batch["actions"]
         error_sum += float(error.norm(dim=-1).sum())
         zero_sum += float(batch["actions"].norm(dim=-1).sum())

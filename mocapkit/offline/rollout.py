@@ -115,7 +115,8 @@ class ReenactmentLatents:
         model = model.to(device)
         with torch.no_grad():
             for clip in dict.fromkeys(self.clips):
-                mean, _ = model.encode(steps.episode_futures(clip).to(device))
+                futures, mask = steps.episode_futures(clip)
+                mean, _ = model.encode(futures.to(device), mask.to(device))
                 self.latents[clip] = torch.tanh(mean).cpu().numpy()
 
     def __call__(self, episode: int, step: int, stack: np.ndarray) -> np.ndarray:

@@ -8,8 +8,8 @@ boundary. Items can be limited to step ranges per episode (a train/validation `S
 `mocapkit.train.splits.split_frames`, with steps as frames); history and future observations
 are still read from the whole episode.
 
-Observations and actions are decoded once into RAM as float32 (the largest D4RL set, AntMaze's
-1M steps x 27, is 108 MB); a batch is one fancy-index gather. A map-style torch Dataset with
+Observations and actions are decoded once into RAM as float32 (1M steps x 27 observations take
+108 MB); a batch is one fancy-index gather. A map-style torch Dataset with
 ``__getitems__``, so `mocapkit.train.sampling.dataset_batches` draws batches from it in the
 shared loop's deterministic order.
 """
@@ -105,8 +105,10 @@ class OfflineSteps(torch.utils.data.Dataset):
         """A whole batch for `torch.utils.data.DataLoader` (collate with `collate_items`)."""
         return self.batch(indices)
 
-    def episode_futures(self, clip_index: int) -> torch.Tensor:
-        """(T, F, D) encoder inputs for every step of episode ``clip_ids[clip_index]``."""
+    def episode_futures(self, clip_index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Encoder inputs for every step of episode ``clip_ids[clip_index]``: futures (T, F, D)
+        and their mask (T, F)."""
         count = int(self.steps_per_clip[clip_index])
-        return self._gather(np.full(count, clip_index, np.int64),
-                            np.arange(count, dtype=np.int64))["future"]
+        items = self._gather(np.full(count, clip_index, np.int64),
+                             np.arange(count, dtype=np.int64))
+        return items["future"], items["future_mask"]

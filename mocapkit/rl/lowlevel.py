@@ -29,6 +29,7 @@ from mocapkit.envs.rewards import REWARD_TERMS
 from mocapkit.envs.tracking import (
     TrackingEnv, TrackingEnvConfig, observation_sizes, value_observation_names,
 )
+from mocapkit.checks import above, at_least, check_fields, optional
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 from mocapkit.rl.networks import ComicPolicy, LatentPolicy, ObservationLayout, ValueNetwork
@@ -82,8 +83,13 @@ class LowLevelTrainConfig(TrainConfig):
     large_work: typing.ClassVar[bool] = False  # small-batch acting: scale out with processes
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.policy not in POLICIES:
             raise UsageError(f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}")
+        check_fields(self, hidden=at_least(1), layers=at_least(1),
+                     latent_dim=optional(at_least(1)), latent_offset=at_least(0),
+                     termination_threshold=above(0.0), time_limit=optional(above(0.0)),
+                     min_steps=at_least(1), comic_latent_dim=at_least(1), eval_envs=at_least(1))
 
     @property
     def samples_per_step(self) -> int:

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from mocapkit.checks import above, at_least, between, check_fields
 from mocapkit.models.losses import inverse_softplus
 
 DUAL_FLOOR = 1e-8
@@ -59,6 +60,15 @@ class VMPOConfig:
     init_std: float = 0.3  # initial action standard deviation
     min_std: float = 1e-3
     latent_kl_weight: float = 5e-4  # comic policy: weight of KL(q(z | refs) || N(0, 1))
+
+    def __post_init__(self) -> None:
+        check_fields(self, gamma=between(0.0, 1.0, low_open=True), unroll=at_least(1),
+                     top_fraction=between(0.0, 1.0, low_open=True), epsilon_eta=above(0.0),
+                     epsilon_alpha_mu=above(0.0), epsilon_alpha_sigma=above(0.0),
+                     init_eta=above(0.0), init_alpha_mu=above(0.0), init_alpha_sigma=above(0.0),
+                     dual_lr_scale=above(0.0), target_update_period=at_least(1),
+                     min_std=above(0.0), init_std=above(self.min_std),
+                     latent_kl_weight=at_least(0.0))
 
 
 # -- the pieces, as functions ----------------------------------------------------------------------

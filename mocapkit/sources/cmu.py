@@ -30,7 +30,6 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mocapkit.errors import InputError, UsageError
 from mocapkit.sources import ids
@@ -485,50 +484,6 @@ def _parse_irregular(path: Path, body: bytes, skeleton: AsfSkeleton, layout: Lay
         values = np.take_along_axis(values, frame_index, axis=0)
         filled = int(sum((~mask[:, offset]).sum() for offset, _ in offsets.values()))
     return np.array(frame_numbers, dtype=np.int64), values, filled
-
-
-# ------------------------------------------------------------------------ forward kinematics
-
-
-def bone_rotations(skeleton: AsfSkeleton, motion: AmcMotion) -> dict[str, Rotation]:
-    """Per bone (and ``"root"``), its world-aligned rotation W (N frames) in the ASF's global
-    frame: W(root) = C·M·C⁻¹ of the root channels, W(b) = W(parent)·C_b·M_b·C_b⁻¹."""
-    index = motion.column_index()
-    num_frames = motion.num_frames
-
-    def local(bone: str) -> Rotation:
-        dofs = [d for d in skeleton.channels(bone)
-                if d in ROTATION_DOFS and f"{bone}.{d}" in index]
-        if not dofs:
-            return Rotation.identity(num_frames)
-        angles = motion.values[:, [index[f"{bone}.{d}"] for d in dofs]]
-        moved = Rotation.from_euler("".join(d[1] for d in dofs), angles, degrees=motion.degrees)
-        axis = Rotation.from_matrix(skeleton.axis_matrix(bone))
-        return axis * moved * axis.inv()
-
-    world = {"root": local("root")}
-    for bone in skeleton.topological_order():
-        world[bone] = world[skeleton.bones[bone].parent] * local(bone)
-    return world
-
-
-def bone_end_positions(skeleton: AsfSkeleton, motion: AmcMotion) -> dict[str, np.ndarray]:
-    """ASF forward kinematics: per bone the (N, 3) world position of its end point, metres, in
-    the ASF's global frame (Y up); ``"root"``: the root position. A bone starts where its parent
-    ends; its end is start + W(b)·direction·length."""
-    index = motion.column_index()
-    translation = np.zeros((motion.num_frames, 3))
-    for axis, name in enumerate(("tx", "ty", "tz")):
-        if f"root.{name}" in index:
-            translation[:, axis] = motion.values[:, index[f"root.{name}"]]
-    rotations = bone_rotations(skeleton, motion)
-    unit = skeleton.length_unit_m
-    ends = {"root": (translation + skeleton.root_position) * unit}
-    for bone in skeleton.topological_order():
-        info = skeleton.bones[bone]
-        ends[bone] = ends[info.parent] + rotations[bone].apply(
-            info.direction * info.length * unit)
-    return ends
 
 
 # ------------------------------------------------------------------------------- clip level

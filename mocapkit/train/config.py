@@ -14,6 +14,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.errors import UsageError
 from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
@@ -43,6 +44,13 @@ class TrainConfig:
     large_work: typing.ClassVar[bool] = True
     """Whether a step is large enough to use several threads (the thread rule)."""
 
+    def __post_init__(self) -> None:
+        check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),
+                     warmup_steps=at_least(0), grad_clip=optional(above(0.0)),
+                     device=one_of("auto", "cpu", "cuda"), checkpoint_every=at_least(1),
+                     keep_checkpoints=at_least(0), log_every=at_least(1),
+                     eval_every=at_least(0), num_workers=at_least(0), threads=at_least(0))
+
     @property
     def samples_per_step(self) -> int:
         """Samples one process trains on per step (log.csv's samples/s counts these)."""
@@ -60,6 +68,10 @@ class VAETrainConfig(TrainConfig):
     model: VAEConfig = field(default_factory=VAEConfig)
 
     kind: typing.ClassVar[str] = "vae"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_fields(self, window=at_least(1))
 
 
 @dataclass
@@ -99,6 +111,8 @@ def config_from_dict(data: dict[str, Any], cls: type) -> Any:
 def _build(cls: type, data: dict[str, Any]) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
+    legacy = getattr(cls, "LEGACY_DEFAULTS", {})  # settings newer than the stored file
+    data = {**{k: v for k, v in legacy.items() if k not in data}, **data}
     unknown = set(data) - fields
     if unknown:
         raise UsageError(f"{cls.__name__}: unknown settings {sorted(unknown)}")

@@ -15,17 +15,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from mocapkit.models.prior import LatentPrior, fit_gaussian, gaussian_baseline_nll_per_dim
 from mocapkit.models.vae import MotionVAE, reconstruction_metrics
-from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
+from mocapkit.train.config import PriorTrainConfig, TrainConfig, VAETrainConfig
 from mocapkit.train.distributed import DistContext
-from mocapkit.train.loop import train_loop
+from mocapkit.train.loop import LoopResult, Validate, train_loop
 from mocapkit.train.run_dir import RunDir
 from mocapkit.train.sampling import collate_items, dataset_batches
 from mocapkit.train.trainer import TrainedRun, load_trained
@@ -52,12 +52,9 @@ def fit_vae(config: VAETrainConfig, data: VAEData, run: RunDir, ctx: DistContext
     root-orientation and joint-angle errors, on whole clips encoded and decoded at once."""
     validate = (lambda m: {"mpjpe_cm": reconstruction_metrics(m, data.val_clips)["mpjpe_cm"]}
                 ) if data.val_clips else None
-    torch.manual_seed(config.seed)
-    model = MotionVAE(config.model, data.feature_mean, data.feature_std)
-    batches = dataset_batches(data.windows, config.batch_size, config.seed, ctx.rank,
-                              ctx.world_size, config.num_workers)
-    result = train_loop(model, batches, config, run, ctx, provenance=data.provenance,
-                        validate=validate)
+    model, result = _train_on_windows(
+        lambda: MotionVAE(config.model, data.feature_mean, data.feature_std), data.windows,
+        data.provenance, config, run, ctx, validate)
     if not ctx.is_main:
         return {}
     metrics = result.summary()
@@ -95,12 +92,8 @@ def fit_prior(config: PriorTrainConfig, data: PriorData, run: RunDir, ctx: DistC
                    if data.val_windows else None)
     validate = (lambda m: {"nll_per_dim": prior_metrics(m, val_batches(), fitted)["nll_per_dim"]}
                 ) if val_batches else None
-    torch.manual_seed(config.seed)
-    model = LatentPrior(config.model)
-    batches = dataset_batches(data.windows, config.batch_size, config.seed, ctx.rank,
-                              ctx.world_size, config.num_workers)
-    result = train_loop(model, batches, config, run, ctx, provenance=data.provenance,
-                        validate=validate)
+    model, result = _train_on_windows(lambda: LatentPrior(config.model), data.windows,
+                                      data.provenance, config, run, ctx, validate)
     if not ctx.is_main:
         return {}
     metrics = result.summary()
@@ -116,6 +109,20 @@ def fit_prior(config: PriorTrainConfig, data: PriorData, run: RunDir, ctx: DistC
 
 def load_prior(run: str | Path, device: str | torch.device = "cpu") -> TrainedRun:
     return load_trained(run, PriorTrainConfig, lambda config: LatentPrior(config.model), device)
+
+
+def _train_on_windows(build_model: Callable[[], nn.Module], windows: Dataset,
+                      provenance: dict[str, str], config: TrainConfig, run: RunDir,
+                      ctx: DistContext, validate: Validate | None
+                      ) -> tuple[nn.Module, LoopResult]:
+    """What both trainers share: the model built from ``config.seed`` and trained on shuffled
+    batches of ``windows`` (this rank's share)."""
+    torch.manual_seed(config.seed)
+    model = build_model()
+    batches = dataset_batches(windows, config.batch_size, config.seed, ctx.rank,
+                              ctx.world_size, config.num_workers)
+    return model, train_loop(model, batches, config, run, ctx, provenance=provenance,
+                             validate=validate)
 
 
 def _batches(dataset: Dataset, batch_size: int) -> Iterable[dict[str, Tensor]]:
