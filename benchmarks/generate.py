@@ -1,0 +1,94 @@
+"""AntMaze dataset generation throughput, one run: `mocapkit d4rl generate antmaze` against the
+raw environment step rate.
+
+Measures, best of ``--repeats``, interleaved (the machine is shared, so each figure is the best
+of its own repeats and the baseline is measured between the generations):
+
+  single env     the baseline: ``env.step`` of one AntMaze v4 environment (the medium maze,
+                 D4RL settings) in a plain loop with pre-drawn uniform actions, steps/s
+  generate       `mocapkit.offline.generate.generate` with ``--envs`` E environments, the random
+                 policy, the waypoint planner, noise, recording and writing the Minari dataset,
+                 samples/s from the first step to the last episode written
+                 (``generate_total_s`` also counts starting the workers and finishing the
+                 dataset)
+
+The target is ``ratio`` = generate / (E x single env) >= 0.7 (E up to the usable cores).
+
+    python benchmarks/generate.py [--envs 2] [--samples 20000] [--repeats 3] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+MAZE = "medium"
+
+
+def single_env_rate(steps: int) -> float:
+    """Steps/s of one environment's ``env.step`` with uniform actions (no recording)."""
+    from mocapkit.offline.maze import builtin_maze
+    from mocapkit.offline.envs import make_env
+
+    maze = builtin_maze(MAZE, "diverse")
+    env = make_env(maze.env_id, maze_map=maze.maze_map, max_episode_steps=steps + 1)
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 8)).astype(np.float32)
+    env.reset(seed=0)
+    start = time.perf_counter()
+    for action in actions:
+        env.step(action)
+    rate = steps / (time.perf_counter() - start)
+    env.close()
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--envs", type=int, default=2)
+    parser.add_argument("--samples", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+
+    from mocapkit.offline.env_pool import usable_cores
+    from mocapkit.offline.generate import GenerateConfig, generate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")
+        single, rates, totals = [], [], []
+        for repeat in range(args.repeats):
+            single.append(single_env_rate(min(args.samples, 5000)))
+            config = GenerateConfig(MAZE, f"bench/generate-{repeat}-v0", samples=args.samples,
+                                    envs=args.envs, seed=repeat)
+            result = generate(config)
+            rates.append(result.samples_per_s)
+            totals.append(result.total_seconds)
+            shutil.rmtree(result.folder)
+        single.append(single_env_rate(min(args.samples, 5000)))
+    figures = {
+        "single_env_sps": max(single), "envs": args.envs, "generate_sps": max(rates),
+        "ratio": max(rates) / (args.envs * max(single)),
+        "generate_total_s": min(totals), "samples": args.samples,
+        "usable_cores": usable_cores(),
+    }
+    if args.json:
+        print(json.dumps(figures))
+        return
+    print(f"{'measure':<16}{'value':>14}")
+    print(f"{'single env':<16}{figures['single_env_sps']:>10,.0f} /s")
+    print(f"{'generate E=' + str(args.envs):<16}{figures['generate_sps']:>10,.0f} /s  "
+          f"({figures['ratio']:.0%} of E x single env; {figures['generate_total_s']:.1f} s "
+          f"for {args.samples:,} samples end to end)")
+
+
+if __name__ == "__main__":
+    main()
