@@ -6,7 +6,7 @@ import typer
 
 from mocapkit import __version__
 from mocapkit.cli import (
-    convert, d4rl, datasets, doctor, encode, humanoid, lowlevel, run, sample, train,
+    convert, d4rl, datasets, doctor, encode, humanoid, lowlevel, plot, run, sample, train,
 )
 
 app = typer.Typer(
@@ -42,6 +42,7 @@ app.command("merge")(convert.merge)
 app.command("inspect")(datasets.inspect)
 app.command("validate")(datasets.validate)
 app.command("export")(datasets.export)
+app.command("plot")(plot.plot)
 app.command("doctor")(doctor.doctor)
 app.add_typer(d4rl.app, name="d4rl")
 app.add_typer(train.app, name="train")

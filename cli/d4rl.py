@@ -1,5 +1,5 @@
-"""`mocapkit d4rl collect|import|eval` (Minari datasets, offline; rollouts of trained policies)
-and `mocapkit train bc` (registered on the `train` sub-app in `cli/app.py`)."""
+"""`mocapkit d4rl collect|generate|import|eval` (Minari datasets, offline; rollouts of trained
+policies) and `mocapkit train bc` (registered on the `train` sub-app in `cli/app.py`)."""
 
 from __future__ import annotations
 
@@ -54,6 +54,82 @@ def collect(
                              temperature=temperature)
     console.print(f"collected {episodes} episodes of {env_id} -> Minari dataset {dataset_id} "
                   f"({folder})", highlight=False)
+
+
+@app.command("generate")
+@reports_errors
+def generate(
+    family: str = typer.Argument(..., help="antmaze (Kitchen's D4RL data was human "
+                                           "teleoperation: it cannot be regenerated)."),
+    maze: str = typer.Option(..., "--maze", help="umaze | medium | large | FILE: a text maze "
+                             "(# wall, . free, r start, g goal, c both; one R and one G: the "
+                             "evaluation start and goal)."),
+    mode: str = typer.Option("diverse", "--mode", help="diverse: starts and goals from the "
+                             "Diverse_GR map's cells (a file's r/c and g/c cells); play: the "
+                             "AntMaze_Medium-v4 / _Large-v4 maps (a file's g cells as goals)."),
+    samples: int = typer.Option(..., "--samples", min=1, help="Environment steps in all (D4RL: "
+                                "1,000,000 = 1,000 episodes of 1,000 steps)."),
+    dataset_id: str = typer.Option(..., "--dataset-id", help="Minari id to create, "
+                                   "namespace/name-vN, under $MINARI_DATASETS_PATH."),
+    policy: str = typer.Option("random", "--policy", help="random (uniform actions) or a "
+                               "goal-reaching ant policy RUN (mocapkit.rl.antgoal); the policy "
+                               "mocapkit ships becomes the default once it is packaged."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Episode i resets with seed + i and "
+                             "draws its noise from its own generator."),
+    envs: int = typer.Option(1, "--envs", min=1, help="Environments stepped in parallel "
+                             "processes (up to the number of cores); the same seed and --envs "
+                             "give identical arrays."),
+    action_noise: float = typer.Option(0.2, "--action-noise", min=0.0, help="Std of the "
+                                       "Gaussian noise added to every action before clipping "
+                                       "to [-1, 1]."),
+    split_on_success: bool = typer.Option(False, "--split-on-success", help="The older, "
+                                          "pre-v1 procedure: a new goal and a new episode at "
+                                          "each success, a reset after 500 steps without one."),
+) -> None:
+    """Generate a D4RL-style AntMaze dataset locally, as Minari's AntMaze v1 data was made.
+
+    AntMaze v4 (continuing task, fixed goal, 1000-step episodes, each with a new start and
+    goal), a breadth-first waypoint planner on the maze grid, the policy on the observation
+    and the vector to the next waypoint, N(0, 0.2^2) action noise, infos goal/success/qpos/
+    qvel, and an eval_env_spec with one fixed start R and goal G. Writes a local Minari
+    dataset that `mocapkit d4rl import` reads; an interrupted run leaves nothing behind.
+
+    Example: mocapkit d4rl generate antmaze --maze medium --mode diverse --samples 1000000
+    --dataset-id local/antmaze-medium-diverse-v1 --envs 2
+    """
+    import time
+
+    from rich.progress import (
+        BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn,
+    )
+
+    from mocapkit.offline.generate import GenerateConfig
+    from mocapkit.offline.generate import generate as run_generate
+
+    if family != "antmaze":
+        extra = (" (Kitchen's D4RL data was human teleoperation and cannot be regenerated)"
+                 if family == "kitchen" else "")
+        raise UsageError(f"d4rl generate makes antmaze datasets, not {family!r}{extra}")
+    config = GenerateConfig(maze=maze, dataset_id=dataset_id, samples=samples, mode=mode,
+                            policy=policy, seed=seed, envs=envs, action_noise=action_noise,
+                            split_on_success=split_on_success)
+    with Progress(TextColumn("generating"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[rate]:,.0f} samples/s"),
+                  TextColumn("{task.fields[successes]} episodes reached their goal"),
+                  TimeRemainingColumn(), console=console, transient=True) as bar:
+        task = bar.add_task("generating", total=samples, rate=0.0, successes=0)
+        start = time.perf_counter()
+
+        def progress(done: int, total: int, successes: int) -> None:
+            rate = done / max(time.perf_counter() - start, 1e-9)
+            bar.update(task, completed=done, total=total, rate=rate, successes=successes)
+
+        result = run_generate(config, progress=progress)
+    console.print(f"generated {result.episodes} episodes, {result.samples:,} steps "
+                  f"({result.samples_per_s:,.0f} samples/s), {result.successful_episodes} "
+                  f"reached their goal -> Minari dataset {dataset_id} ({result.folder}); "
+                  f"import it with: mocapkit d4rl import {dataset_id} --out DIR",
+                  highlight=False)
 
 
 @app.command("import")

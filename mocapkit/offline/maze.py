@@ -164,8 +164,8 @@ def parse_maze_text(text: str, mode: str, source: str = "<maze>") -> AntMaze:
         maze_map = [[_FILE_CODES[c] for c in row] for row in rows]
     reset_cells, goal_cells = start_and_goal_cells(maze_map)
     component = MazeGrid(maze_map).reachable_from(cells["R"][0])
-    for cell, what in ([(cells["G"][0], "G")] + [(c, "start") for c in reset_cells]
-                       + [(c, "goal") for c in goal_cells]):
+    for cell, what in ([(cells["G"][0], "G")] + [(c, "goal") for c in goal_cells]
+                       + [(c, "start") for c in reset_cells]):
         if not component[cell]:
             raise InputError(source, f"{at(cell)}: this {what} cell cannot be reached from R")
     for goal in goal_cells:
