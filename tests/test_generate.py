@@ -417,6 +417,8 @@ def test_the_policy_sees_the_observation_and_the_vector_to_its_waypoint(minari_r
             shift = centre - waypoint
             assert (shift >= -1e-5).all() and (shift <= 0.2 + 1e-5).all()
             noise.append(episode.actions[t] - out[0])
+    assert minari.load_dataset("test/policy-v1").storage.metadata["mocapkit_generate"][
+        "policy"] == "_RecordingPolicy"
     noise = np.concatenate(noise)
     assert abs(noise.mean()) < 0.03 and 0.17 < noise.std() < 0.23  # N(0, 0.2^2), little clipped
 

@@ -108,8 +108,8 @@ def generate(config: GenerateConfig, progress: Progress | None = None,
              policy: GoalPolicy | None = None) -> GenerateResult:
     """Generate the local Minari dataset ``config.dataset_id`` (see the module docstring).
 
-    ``policy``: a `GoalPolicy` object to use instead of loading ``config.policy`` (which then
-    only names it in the metadata).
+    ``policy``: a `GoalPolicy` object to use instead of loading ``config.policy`` (the metadata
+    then names it by ``config.policy``, or by its class while that is ``random``).
     """
     started = time.perf_counter()
     _check(config)
@@ -117,8 +117,8 @@ def generate(config: GenerateConfig, progress: Progress | None = None,
     if policy is None:
         policy, policy_record = load_policy(config.policy)
     else:
-        policy_record = {"policy": config.policy or type(policy).__name__,
-                         "policy_sha256": None}
+        name = type(policy).__name__ if config.policy == "random" else config.policy
+        policy_record = {"policy": name, "policy_sha256": None}
     steps_limit = config.samples + 1 if config.split_on_success else config.max_episode_steps
     env_kwargs = {"id": maze.env_id, "maze_map": maze.maze_map, "continuing_task": True,
                   "reset_target": config.split_on_success, "max_episode_steps": steps_limit}
@@ -198,6 +198,7 @@ class _Streams:
         self.uniform = np.zeros((count, _CHUNK, ACTION_SIZE))
         self.jitter = np.zeros((count, _CHUNK, 2))
         self.position = np.zeros(count, dtype=np.int64)
+        self._rows = np.arange(count)
 
     def start(self, row: int, run: int) -> None:
         self.generators[row] = np.random.default_rng(np.random.SeedSequence(
@@ -213,8 +214,7 @@ class _Streams:
 
     def current(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(E, 8) noise, (E, 8) uniform actions, (E, 2) jitter of every environment's step."""
-        rows = np.arange(len(self.position))
-        at = self.position
+        rows, at = self._rows, self.position
         return self.noise[rows, at], self.uniform[rows, at], self.jitter[rows, at]
 
     def advance(self, rows: np.ndarray) -> None:
@@ -249,6 +249,7 @@ class _Collector:
         self.samples_done = self.successes = self.episodes_written = 0
         self.pending: dict[int, object] = {}  # v1: finished episodes waiting for their turn
         self._last_progress = 0.0
+        self._active: np.ndarray | None = None  # cache of _active_rows
 
     # -- runs and episodes
     def _start_runs(self, rows: np.ndarray) -> None:
@@ -257,10 +258,12 @@ class _Collector:
         for row in rows:
             if self.runs_total is not None and self.runs_started >= self.runs_total:
                 self.run_of[row] = -1
+                self._active = None
                 continue
             run = self.runs_started
             self.runs_started += 1
             self.run_of[row] = run
+            self._active = None
             if not self.split:
                 self.limit[row] = min(self.config.max_episode_steps,
                                       self.config.samples - run * self.config.max_episode_steps)
@@ -324,12 +327,13 @@ class _Collector:
         pool, config = self.pool, self.config
         self._start_runs(np.arange(config.envs))
         while True:
-            rows = np.flatnonzero(self.run_of >= 0)
+            rows = self._active_rows()
             if self.split:
                 remaining = config.samples - self.samples_done
                 if remaining < len(rows):  # the last samples: cut the other episodes now
                     self._finish_episodes(rows[remaining:], np.ones(len(rows) - remaining, bool))
                     self.run_of[rows[remaining:]] = -1
+                    self._active = None
                     rows = rows[:remaining]
             if not len(rows):
                 break
@@ -347,6 +351,12 @@ class _Collector:
             self._report()
         self._report(force=True)
 
+    def _active_rows(self) -> np.ndarray:
+        """The environments with a run (recomputed after `run_of` changed)."""
+        if self._active is None:
+            self._active = np.flatnonzero(self.run_of >= 0)
+        return self._active
+
     def _act(self, observation: np.ndarray, goal_vector: np.ndarray) -> np.ndarray:
         actions = np.asarray(self.policy.act(observation.astype(np.float32),
                                              goal_vector.astype(np.float32),
@@ -357,15 +367,15 @@ class _Collector:
         return actions
 
     def _record(self, rows: np.ndarray, actions: np.ndarray) -> None:
-        t = self.steps[rows]
+        t = self.steps[rows] + 1
         frames = self.pool.frames[rows]
-        self.actions[rows, t] = actions[rows]
-        self.frames[rows, t + 1] = frames
-        self.steps[rows] = t + 1
+        self.actions[rows, t - 1] = actions[rows]
+        self.frames[rows, t] = frames
+        self.steps[rows] = t
         self.samples_done += len(rows)
-        terminated = frames[:, TERMINATED] > 0.5
-        ended = terminated | (frames[:, TRUNCATED] > 0.5)
         if self.split:
+            terminated = frames[:, TERMINATED] > 0.5
+            ended = terminated | (frames[:, TRUNCATED] > 0.5)
             succeeded = frames[:, SUCCESS] > 0.5
             self.since_success[rows] = np.where(succeeded, 0, self.since_success[rows] + 1)
             run_ends = ended | (self.since_success[rows] > self.config.timeout_steps)
@@ -373,9 +383,12 @@ class _Collector:
             if self.samples_done >= self.config.samples:
                 run_ends = episode_ends = np.ones(len(rows), dtype=bool)
             cut = episode_ends & ~terminated
-        else:
-            run_ends = episode_ends = ended | (self.steps[rows] >= self.limit[rows])
-            cut = episode_ends
+        else:  # the time limit (or the last episode's cut), or a termination
+            episode_ends = (t >= self.limit[rows]) | \
+                (frames[:, TERMINATED] + frames[:, TRUNCATED] > 0.5)
+            if not episode_ends.any():
+                return
+            run_ends = cut = episode_ends
         if episode_ends.any():
             self._finish_episodes(rows[episode_ends], cut[episode_ends])
             going_on = rows[episode_ends & ~run_ends]
@@ -385,6 +398,7 @@ class _Collector:
                 finished = rows[run_ends]
                 if self.split and self.samples_done >= self.config.samples:
                     self.run_of[finished] = -1
+                    self._active = None
                 else:
                     self._start_runs(finished)
 
