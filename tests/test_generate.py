@@ -467,6 +467,16 @@ def test_round_trip_through_import_and_plot(medium, minari_root, tmp_path):
     assert imported.kind == "offline" and len(imported.clip_ids) == 3
     assert imported.manifest.config["env_family"] == "antmaze"
     assert imported.manifest.config["minari_metadata"]["mocapkit_generate"]["envs"] == 2
+    from mocapkit.offline.evaluate import env_spec_of
+
+    env_id, kwargs = env_spec_of(imported)  # what `d4rl eval` rolls out in: R -> G
+    assert (env_id, kwargs["max_episode_steps"]) == ("AntMaze_Medium_Diverse_GR-v4", T)
+    env = make_env(env_id, **kwargs)
+    observation, _ = env.reset(seed=0)
+    grid = MazeGrid(kwargs["maze_map"])
+    assert tuple(grid.xy_to_cell(observation["achieved_goal"])) == (1, 1)
+    assert tuple(grid.xy_to_cell(observation["desired_goal"])) == (6, 6)
+    env.close()
     clip = imported.read_clip("episode_2")
     assert clip.arrays["infos.qpos"].shape == (8, 15) and clip.arrays["actions"].shape == (7, 8)
     png = tmp_path / "maze.png"
@@ -519,6 +529,8 @@ def test_cli_generate(minari_root, tmp_path):
         (["antmaze", "--maze", "medium", "--policy", str(tmp_path / "none")],
          "no such file or directory"),
         (["antmaze", "--maze", "medium", "--dataset-id", "cli/file-v0"], "already exists"),
+        (["antmaze", "--maze", "medium", "--dataset-id", "D4RL/antmaze/medium-diverse-v1"],
+         "the D4RL namespace holds the published datasets"),
     ]:
         argv = ["d4rl", "generate", *args, "--samples", "5"]
         if "--dataset-id" not in args:

@@ -142,6 +142,10 @@ def generate(config: GenerateConfig, progress: Progress | None = None,
 
 def _check(config: GenerateConfig) -> None:
     check_dataset_id(config.dataset_id)
+    if config.dataset_id.split("/")[0] == "D4RL":
+        raise UsageError(f"--dataset-id {config.dataset_id}: the D4RL namespace holds the "
+                         "published datasets (and imports get their licence); generate into "
+                         "your own, e.g. local/antmaze-medium-diverse-v1")
     if config.samples < 1:
         raise UsageError("--samples must be at least 1")
     if config.envs < 1:
