@@ -6,13 +6,17 @@ of its own repeats and the baseline is measured between the generations):
 
   single env     the baseline: ``env.step`` of one AntMaze v4 environment (the medium maze,
                  D4RL settings) in a plain loop with pre-drawn uniform actions, steps/s
+  parallel envs  E processes each stepping its own environment that way at the same time, no
+                 coordination: the aggregate steps/s the machine gives E environments right
+                 now (on a shared machine it can be far below E x single env)
   generate       `mocapkit.offline.generate.generate` with ``--envs`` E environments, the random
                  policy, the waypoint planner, noise, recording and writing the Minari dataset,
                  samples/s from the first step to the last episode written
                  (``generate_total_s`` also counts starting the workers and finishing the
                  dataset)
 
-The target is ``ratio`` = generate / (E x single env) >= 0.7 (E up to the usable cores).
+The target is ``ratio`` = generate / (E x single env) >= 0.7 (E up to the idle cores);
+``ratio_to_parallel`` = generate / parallel envs shows the lock-step's own cost.
 
     python benchmarks/generate.py [--envs 2] [--samples 20000] [--repeats 3] [--json]
 """
@@ -35,8 +39,8 @@ MAZE = "medium"
 
 def single_env_rate(steps: int) -> float:
     """Steps/s of one environment's ``env.step`` with uniform actions (no recording)."""
-    from mocapkit.offline.maze import builtin_maze
     from mocapkit.offline.envs import make_env
+    from mocapkit.offline.maze import builtin_maze
 
     maze = builtin_maze(MAZE, "diverse")
     env = make_env(maze.env_id, maze_map=maze.maze_map, max_episode_steps=steps + 1)
@@ -48,6 +52,28 @@ def single_env_rate(steps: int) -> float:
     rate = steps / (time.perf_counter() - start)
     env.close()
     return rate
+
+
+def _timed_steps(steps: int, queue) -> None:
+    rate = single_env_rate(steps)  # warm-up inside: env built before the clock starts
+    queue.put(steps / rate)
+
+
+def parallel_env_rate(count: int, steps: int) -> float:
+    """Aggregate steps/s of ``count`` processes each timing ``steps`` steps of its own
+    environment at the same time."""
+    import multiprocessing as mp
+
+    context = mp.get_context("spawn")
+    queue = context.Queue()
+    processes = [context.Process(target=_timed_steps, args=(steps, queue))
+                 for _ in range(count)]
+    for process in processes:
+        process.start()
+    seconds = [queue.get() for _ in processes]
+    for process in processes:
+        process.join()
+    return count * steps / max(seconds)
 
 
 def main() -> None:
@@ -64,9 +90,10 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")
-        single, rates, totals = [], [], []
+        single, parallel, rates, totals = [], [], [], []
         for repeat in range(args.repeats):
             single.append(single_env_rate(min(args.samples, 5000)))
+            parallel.append(parallel_env_rate(args.envs, min(args.samples, 5000)))
             config = GenerateConfig(MAZE, f"bench/generate-{repeat}-v0", samples=args.samples,
                                     envs=args.envs, seed=repeat)
             result = generate(config)
@@ -77,6 +104,7 @@ def main() -> None:
     figures = {
         "single_env_sps": max(single), "envs": args.envs, "generate_sps": max(rates),
         "ratio": max(rates) / (args.envs * max(single)),
+        "parallel_envs_sps": max(parallel), "ratio_to_parallel": max(rates) / max(parallel),
         "generate_total_s": min(totals), "samples": args.samples,
         "usable_cores": usable_cores(),
     }
@@ -85,9 +113,12 @@ def main() -> None:
         return
     print(f"{'measure':<16}{'value':>14}")
     print(f"{'single env':<16}{figures['single_env_sps']:>10,.0f} /s")
+    print(f"{'parallel envs':<16}{figures['parallel_envs_sps']:>10,.0f} /s  ({args.envs} "
+          "free-running processes)")
     print(f"{'generate E=' + str(args.envs):<16}{figures['generate_sps']:>10,.0f} /s  "
           f"({figures['ratio']:.0%} of E x single env; {figures['generate_total_s']:.1f} s "
-          f"for {args.samples:,} samples end to end)")
+          f"for {args.samples:,} samples end to end; {figures['ratio_to_parallel']:.0%} of "
+          "parallel envs)")
 
 
 if __name__ == "__main__":
