@@ -9,16 +9,20 @@ of its own repeats and the baseline is measured between the generations):
   parallel envs  E processes each stepping its own environment that way at the same time, no
                  coordination: the aggregate steps/s the machine gives E environments right
                  now (on a shared machine it can be far below E x single env)
-  generate       `mocapkit.offline.generate.generate` with ``--envs`` E environments, the random
-                 policy, the waypoint planner, noise, recording and writing the Minari dataset,
-                 samples/s from the first step to the last episode written
+  generate       `mocapkit.offline.generate.generate` with ``--envs`` E environments: the
+                 waypoint planner, a policy (``--policy linear``: a fixed linear map of the
+                 observation and the waypoint vector, so everything but a network's inference
+                 is measured; ``random``: uniform actions, no planner), noise, recording and
+                 writing the Minari dataset, samples/s from the first step to the last
+                 episode written
                  (``generate_total_s`` also counts starting the workers and finishing the
                  dataset)
 
 The target is ``ratio`` = generate / (E x single env) >= 0.7 (E up to the idle cores);
 ``ratio_to_parallel`` = generate / parallel envs shows the lock-step's own cost.
 
-    python benchmarks/generate.py [--envs 2] [--samples 20000] [--repeats 3] [--json]
+    python benchmarks/generate.py [--envs 2] [--samples 20000] [--policy linear|random]
+                                  [--repeats 3] [--json]
 """
 
 from __future__ import annotations
@@ -35,6 +39,16 @@ from pathlib import Path
 import numpy as np
 
 MAZE = "medium"
+
+
+class LinearPolicy:
+    """A fixed linear map of [observation, goal vector] squashed by tanh (no network)."""
+
+    def __init__(self):
+        self.weights = np.random.default_rng(0).normal(0, 0.1, (29, 8)).astype(np.float32)
+
+    def act(self, observation, goal_vector, deterministic=True):
+        return np.tanh(np.concatenate([observation, goal_vector], axis=1) @ self.weights)
 
 
 def single_env_rate(steps: int) -> float:
@@ -80,6 +94,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, default=2)
     parser.add_argument("--samples", type=int, default=20_000)
+    parser.add_argument("--policy", choices=("linear", "random"), default="linear")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
@@ -95,8 +110,9 @@ def main() -> None:
             single.append(single_env_rate(min(args.samples, 5000)))
             parallel.append(parallel_env_rate(args.envs, min(args.samples, 5000)))
             config = GenerateConfig(MAZE, f"bench/generate-{repeat}-v0", samples=args.samples,
-                                    envs=args.envs, seed=repeat)
-            result = generate(config)
+                                    envs=args.envs, seed=repeat,
+                                    policy="random" if args.policy == "random" else "linear")
+            result = generate(config, policy=LinearPolicy() if args.policy == "linear" else None)
             rates.append(result.samples_per_s)
             totals.append(result.total_seconds)
             shutil.rmtree(result.folder)
@@ -105,7 +121,7 @@ def main() -> None:
         "single_env_sps": max(single), "envs": args.envs, "generate_sps": max(rates),
         "ratio": max(rates) / (args.envs * max(single)),
         "parallel_envs_sps": max(parallel), "ratio_to_parallel": max(rates) / max(parallel),
-        "generate_total_s": min(totals), "samples": args.samples,
+        "generate_total_s": min(totals), "samples": args.samples, "policy": args.policy,
         "usable_cores": usable_cores(),
     }
     if args.json:

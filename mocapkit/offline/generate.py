@@ -342,11 +342,11 @@ class _Collector:
             if not len(rows):
                 break
             noise, uniform, jitter = self.streams.current()
-            achieved = pool.achieved_goal
-            waypoints = self.follower.waypoints(achieved, pool.desired_goal, jitter)
-            if self.policy is None:
+            if self.policy is None:  # uniform random actions need no waypoints
                 base = uniform
             else:
+                achieved = pool.achieved_goal
+                waypoints = self.follower.waypoints(achieved, pool.desired_goal, jitter)
                 base = self._act(pool.observation, waypoints - achieved)
             actions = np.clip(base + noise, -1.0, 1.0).astype(np.float32)
             pool.step(actions, rows)
