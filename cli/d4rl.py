@@ -90,9 +90,10 @@ def generate(
 
     AntMaze v4 (continuing task, fixed goal, 1000-step episodes, each with a new start and
     goal), a breadth-first waypoint planner on the maze grid, the policy on the observation
-    and the vector to the next waypoint, N(0, 0.2^2) action noise, infos goal/success/qpos/
-    qvel, and an eval_env_spec with one fixed start R and goal G. Writes a local Minari
-    dataset that `mocapkit d4rl import` reads; an interrupted run leaves nothing behind.
+    and the vector to the next waypoint, N(0, 0.2^2) action noise, the infos goal, success,
+    qpos and qvel, and an eval_env_spec with one fixed start R and goal G. Writes a local
+    Minari dataset that `mocapkit d4rl import` reads; an interrupted run leaves nothing
+    behind.
 
     Example: mocapkit d4rl generate antmaze --maze medium --mode diverse --samples 1000000
     --dataset-id local/antmaze-medium-diverse-v1 --envs 2
