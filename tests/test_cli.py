@@ -14,7 +14,7 @@ from mocapkit.cli.app import app
 
 runner = CliRunner()
 COMMANDS = ("convert", "merge", "inspect", "validate", "export", "doctor", "train", "encode",
-            "sample", "d4rl", "run", "quickstart")
+            "sample", "d4rl", "run", "quickstart", "plot")
 
 
 def test_version():
