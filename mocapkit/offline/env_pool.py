@@ -219,7 +219,10 @@ class AntMazePool:
     def step(self, actions: np.ndarray, rows: np.ndarray) -> None:
         """Step environments ``rows`` with ``actions[rows]`` ((E, 8) float32)."""
         self.actions[rows] = actions[rows]
-        self._run({int(row): _STEP for row in rows}, self._step_local)
+        if len(rows) == 1 and rows[0] == 0:  # only the local environment
+            self._step_local()
+        else:
+            self._run({int(row): _STEP for row in rows}, self._step_local)
 
     def _reset_local(self, seed: int) -> None:
         observation, info = self.env.reset(seed=seed)

@@ -203,6 +203,7 @@ class _Streams:
         self.jitter = np.zeros((count, _CHUNK, 2))
         self.position = np.zeros(count, dtype=np.int64)
         self._rows = np.arange(count)
+        self._until_full = _CHUNK  # advances before any position can reach _CHUNK
 
     def start(self, row: int, run: int) -> None:
         self.generators[row] = np.random.default_rng(np.random.SeedSequence(
@@ -223,8 +224,11 @@ class _Streams:
 
     def advance(self, rows: np.ndarray) -> None:
         self.position[rows] += 1
-        for row in rows[self.position[rows] == _CHUNK]:
-            self._fill(int(row))
+        self._until_full -= 1
+        if self._until_full <= 0:  # some environment may have used its whole chunk
+            for row in rows[self.position[rows] >= _CHUNK]:
+                self._fill(int(row))
+            self._until_full = _CHUNK - int(self.position.max())
 
 
 class _Collector:

@@ -255,6 +255,10 @@ class WaypointPlanner:
         self.index = np.full(free.shape, -1, dtype=np.int64)
         self.index[free] = np.arange(n)
         self._padded_index = np.pad(self.index, 1, constant_values=-1)  # outside: -1
+        grid = self.grid
+        self._flip = np.array([-1.0, 1.0])
+        self._shift = np.array([grid.y_center, grid.x_center]) + grid.cell_size
+        self._last = np.array(self._padded_index.shape) - 1
         neighbours = np.full((n, 4), -1, dtype=np.int64)
         for k, (di, dj) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
             i, j = self.cells[:, 0] + di, self.cells[:, 1] + dj
@@ -276,12 +280,10 @@ class WaypointPlanner:
     def cell_index(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) XY (m) -> (N,) the free-cell number of the cell each lies in (-1: a wall or
         outside the maze)."""
-        grid, padded = self.grid, self._padded_index
-        row = ((grid.y_center - xy[:, 1]) // grid.cell_size).astype(np.int64) + 1
-        col = ((xy[:, 0] + grid.x_center) // grid.cell_size).astype(np.int64) + 1
-        row = np.minimum(np.maximum(row, 0), padded.shape[0] - 1)
-        col = np.minimum(np.maximum(col, 0), padded.shape[1] - 1)
-        return padded[row, col]
+        # (row, col) + 1 of the border-padded index: ((y_c - y) // s + 1, (x + x_c) // s + 1)
+        rc = ((xy[:, ::-1] * self._flip + self._shift) // self.grid.cell_size).astype(np.int64)
+        rc = np.minimum(np.maximum(rc, 0), self._last)
+        return self._padded_index[rc[:, 0], rc[:, 1]]
 
     def path(self, start: tuple[int, int], goal: tuple[int, int]) -> np.ndarray:
         """(K, 2) cells from ``start`` to ``goal`` inclusive on a shortest path; ValueError when
@@ -307,10 +309,12 @@ class WaypointFollower:
     def __init__(self, planner: WaypointPlanner, n: int, threshold: float = WAYPOINT_THRESHOLD,
                  jitter: float = WAYPOINT_JITTER):
         self.planner, self.threshold, self.jitter = planner, float(threshold), float(jitter)
-        self.goal_xy = np.full((n, 2), np.inf)
+        self.goal_xy = np.full((n, 2), np.inf)  # inf: re-plan at the next call
         self.goal = np.zeros(n, dtype=np.int64)
         self.target = np.zeros(n, dtype=np.int64)
         self.waypoint = np.zeros((n, 2))
+        self.cell = np.full(n, -1, dtype=np.int64)  # the ant's cell at the last call
+        self.heading_for_goal = np.zeros(n, dtype=bool)  # target == goal
 
     def waypoints(self, achieved: np.ndarray, desired: np.ndarray,
                   jitter: np.ndarray) -> np.ndarray:
@@ -318,18 +322,23 @@ class WaypointFollower:
         ``jitter`` (n, 2) U(0, 1) samples, used (x ``self.jitter``) where a target moves on."""
         planner = self.planner
         cell = planner.cell_index(achieved)
-        moved = desired - self.goal_xy
-        replan = ((moved * moved).sum(axis=-1) > 1e-6) & (cell >= 0)
-        if replan.any():
+        fresh = None
+        if (desired != self.goal_xy).any():  # a new goal: re-plan from the ant's cell
+            replan = (desired != self.goal_xy).any(axis=1) & (cell >= 0)
             self.goal[replan] = planner.cell_index(desired[replan])
             self.goal_xy[replan] = desired[replan]
-        stray = (cell >= 0) & (planner.distance[cell, self.target] > 1) & ~replan
-        fresh = replan | stray
-        if fresh.any():
+            fresh = replan
+        if (cell != self.cell).any():  # only a new cell can take the ant off its path
+            stray = (cell >= 0) & (planner.distance[cell, self.target] > 1)
+            fresh = stray if fresh is None else fresh | stray
+            self.cell = cell
+        if fresh is not None and fresh.any():
             self._set_target(fresh, planner.next_index[self.goal[fresh], cell[fresh]], None)
         offset = self.waypoint - achieved
-        close = (offset * offset).sum(axis=-1) <= self.threshold ** 2
-        advance = close & (self.target != self.goal) & ~fresh
+        advance = (np.einsum("ij,ij->i", offset, offset) <= self.threshold ** 2) & \
+            ~self.heading_for_goal
+        if fresh is not None:
+            advance &= ~fresh
         if advance.any():
             self._set_target(advance, planner.next_index[self.goal[advance], self.target[advance]],
                              jitter[advance] * self.jitter)
@@ -343,3 +352,4 @@ class WaypointFollower:
         at_goal = target == self.goal[rows]
         xy[at_goal] = self.goal_xy[rows][at_goal]
         self.waypoint[rows] = xy
+        self.heading_for_goal[rows] = at_goal
