@@ -40,7 +40,7 @@ ACHIEVED_GOAL = slice(OBSERVATION_SIZE, OBSERVATION_SIZE + GOAL_SIZE)
 DESIRED_GOAL = slice(OBSERVATION_SIZE + GOAL_SIZE, OBSERVATION_SIZE + 2 * GOAL_SIZE)
 REWARD, TERMINATED, TRUNCATED, SUCCESS = range(OBSERVATION_SIZE + 2 * GOAL_SIZE, _WIDTH)
 _STEP, _RESET, _CLOSE, _OK = b"s", b"r", b"q", b"k"
-DEFAULT_SPIN_S = 0.0005  # s: about one ant step
+DEFAULT_SPIN_S = 0.002  # s: a few ant steps; the poll yields the core meanwhile
 
 
 class EnvPoolError(MocapkitError):
