@@ -36,7 +36,8 @@ def doctor(
         table.add_column("status")
         table.add_column("detail", overflow="fold")
         for result in results:
-            status = "[green]OK[/]" if result.ok else "[bold red]FAILED[/]"
+            status = ("[green]OK[/]" if result.ok else
+                      "[yellow]absent[/]" if not result.required else "[bold red]FAILED[/]")
             table.add_row(result.name, status, result.detail)
         console.print(table)
         console.print("[green]all required checks OK[/]" if ok

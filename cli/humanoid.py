@@ -104,6 +104,7 @@ def _quickstart(out: Path, lowlevel: bool, device: str) -> None:
     outcomes = humanoid.run(config, stages, log=_log)
     _print_dataset(out / "data")
     print_outputs(out, outcomes)
+    print_next_steps(out)
 
 
 def _print_dataset(data: Path) -> None:
@@ -128,6 +129,55 @@ def print_outputs(out: Path, outcomes) -> None:
             table.add_row(outcome.name, outcome.status, path, _figures(Path(path)))
     console.print(table)
     console.print(f"pipeline state: {out / 'pipeline.json'}; settings: {out / 'config.json'}")
+
+
+def print_next_steps(out: Path) -> None:
+    """The quickstart's pictures, what its numbers mean, and where to go from here."""
+    pictures = [out / stage / "curves.png" for stage in ("vae", "prior", "lowlevel")]
+    pictures = [p for p in pictures if p.is_file()]
+    samples = sorted((out / "samples" / "figures").glob("*.png"))
+    lines = ["[bold]pictures[/]"]
+    lines += [f"  learning curves   {p}" for p in pictures]
+    lines += [f"  samples           {p}" for p in samples]
+    lines.append(f"  any clip          mocapkit plot {out / 'data'} --out clip.png")
+    vae = _metrics(out / "vae")
+    prior = _metrics(out / "prior")
+    lines.append("[bold]what the numbers mean[/]")
+    if vae:
+        lines.append(
+            f"  VAE: validation MPJPE {vae.get('val_mpjpe_cm', float('nan')):.1f} cm (mean "
+            f"body-position error of the held-out last 2 s after encoding and decoding) after "
+            f"{vae.get('steps', 0):,} steps on one 10 s clip; examples/cmu_01_01.py trains "
+            "longer on a whole real clip (README: Benchmarks and examples), and "
+            "examples/cmu_multiclip.py on five trials validated on an unseen one.")
+    if prior:
+        lines.append(
+            f"  prior: validation NLL {prior.get('val_nll_per_dim', float('nan')):.2f} nats per "
+            "latent dimension against "
+            f"{prior.get('baseline_fitted_gaussian_nll_per_dim', float('nan')):.2f} for a "
+            "Gaussian fitted to the training latents (lower is better; below it, the prior "
+            "predicts the motion).")
+    mcap = sorted((out / "data").glob("*.mcap"))
+    lines += [
+        "[bold]next steps[/]",
+        f"  view the motion in Foxglove: open {mcap[0] if mcap else out / 'data'} (Foxglove app "
+        "or app.foxglove.dev, Open local file), add a 3D panel and set its display frame to "
+        "`world`: the topic /mocapkit/transforms (foxglove.FrameTransforms, a frame per body) "
+        "places the bodies of /mocapkit/scene (foxglove.SceneUpdate); the samples are in "
+        f"{out / 'samples'}; the raw frames of every array are on /mocapkit/frames.",
+        "  convert your own motion capture: mocapkit convert ~/cmu/subjects/01 --out "
+        "data/v2020 (CMU: the subject's .asf beside its .amc files; AMASS: .npz files or "
+        "folders; see datasets.md)",
+        "  train the whole pipeline on it: mocapkit run humanoid --source data/v2020 --out "
+        "runs/mine --vae-steps 20000 --prior-steps 20000 (mocapkit run humanoid --help)",
+    ]
+    for line in lines:
+        console.print(line, highlight=False, soft_wrap=True)
+
+
+def _metrics(run: Path) -> dict:
+    path = run / "metrics.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _figures(path: Path) -> str:

@@ -12,25 +12,43 @@ from mocapkit.errors import UsageError
 
 @command(reads=True)
 def plot(
-    dataset: Path = typer.Argument(..., help="A dataset directory: an AntMaze `offline` dataset "
-                                             "(from `mocapkit d4rl import`)."),
+    dataset: Path = typer.Argument(..., help="A dataset directory: a `motion` dataset (from "
+                                             "`mocapkit convert` or `sample`) or an AntMaze "
+                                             "`offline` dataset (from `mocapkit d4rl import`)."),
     out: Path = typer.Option(..., "--out", "-o", help="New PNG file."),
+    clip: str = typer.Option(None, "--clip", help="Motion datasets: the clip to draw (default: "
+                             "the first)."),
 ) -> None:
-    """Draw a dataset: for AntMaze, the maze with every episode's XY path (its coverage).
+    """Draw a dataset. Motion: one clip's root path from above and a filmstrip of side-view stick
+    figures at evenly spaced frames. AntMaze: the maze with every episode's XY path (its
+    coverage).
 
-    Example: mocapkit plot data/antmaze --out antmaze.png
+    Example: mocapkit plot data/v2020 --clip CMU_001_01 --out clip.png
     """
-    from mocapkit.offline.plots import plot_antmaze_dataset
     from mocapkit.offline.training import dataset_env_family
     from mocapkit.shards.dataset import Dataset
 
     if out.exists():
         raise UsageError(f"--out {out} already exists; choose a new file")
     opened = Dataset.open(dataset)
-    if opened.kind != "offline" or dataset_env_family(opened) != "antmaze":
+    if opened.kind == "motion":
+        from mocapkit.plots.motion import MotionView, plot_clip
+
+        clip_id = clip or opened.clip_ids[0]
+        if clip_id not in opened.clip_ids:
+            raise UsageError(f"--clip {clip_id}: no such clip in {dataset}")
+        arrays = opened.read_clip(clip_id, ["position", "quaternion", "body_positions"])
+        plot_clip(MotionView.of_arrays(clip_id, arrays.arrays, arrays.dt), out)
+    elif opened.kind == "offline" and dataset_env_family(opened) == "antmaze":
+        from mocapkit.plots.antmaze import plot_antmaze_dataset
+
+        if clip is not None:
+            raise UsageError("--clip is for motion datasets; an AntMaze plot draws every "
+                             "episode")
+        plot_antmaze_dataset(opened, out)
+    else:
         kind = opened.kind if opened.kind != "offline" else \
             f"offline {dataset_env_family(opened) or 'unknown-environment'}"
-        raise UsageError(f"mocapkit plot draws AntMaze offline datasets for now; {dataset} is a "
-                         f"{kind} dataset")
-    plot_antmaze_dataset(opened, out)
+        raise UsageError(f"mocapkit plot draws motion and AntMaze offline datasets; {dataset} "
+                         f"is a {kind} dataset")
     console.print(f"-> {out}", highlight=False)

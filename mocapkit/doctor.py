@@ -30,7 +30,14 @@ PACKAGES = (
     ("minari", "minari"), ("gymnasium", "gymnasium"), ("gymnasium-robotics", "gymnasium_robotics"),
     ("numpy", "numpy"), ("scipy", "scipy"),
     ("foxglove-schemas-protobuf", "foxglove_schemas_protobuf"),
+    ("matplotlib", "matplotlib"), ("typer", "typer"), ("rich", "rich"),
 )
+OPTIONAL_PACKAGES = (
+    ("tensorboard", "tensorboard", "TensorBoard events in RUN/tensorboard (pip install "
+                                   "tensorboard)"),
+    ("jax", "jax", "only for the Minari DataCollector oracle test (pip install jax)"),
+)
+"""(label, module, what it adds): reported, never required."""
 
 
 @dataclass
@@ -70,6 +77,14 @@ def check_imports() -> list[CheckResult]:
             results.append(CheckResult(label, True, version))
         except Exception as err:  # any import failure is the finding
             results.append(CheckResult(label, False, f"{type(err).__name__}: {err}"))
+    for label, module_name, adds in OPTIONAL_PACKAGES:
+        try:
+            with _quiet():
+                detail = f"{_version(module_name)} (optional: {adds})"
+            ok = True
+        except Exception:  # absent is fine: optional
+            detail, ok = f"not installed (optional: {adds})", False
+        results.append(CheckResult(f"{label} (optional)", ok, detail, required=False))
     return results
 
 
@@ -172,7 +187,7 @@ def run_all() -> list[CheckResult]:
     """Every check, in display order."""
     results = check_imports()
     results.append(check_torch())
-    if all(r.ok for r in results):
+    if all(r.ok for r in results if r.required):
         results += [check_dm_control(), check_kitchen(), check_antmaze()]
     results.append(check_minari_datasets())
     return results

@@ -32,6 +32,7 @@ from mocapkit.fileio import is_occupied
 from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
+from mocapkit.plots.motion import MotionView
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
 from mocapkit import provenance
@@ -363,6 +364,7 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
                          provenance.DATA_MANIFEST: dataset.manifest_sha256 or ""}
     settings = {k: list(v) if isinstance(v, tuple) else v
                 for k, v in dataclasses.asdict(config).items()}
+    views = []
     with DatasetWriter(out, "motion", motion_arrays.MOTION_ARRAYS,
                        formats=config.formats, config={"sample": settings},
                        provenance=sample_provenance) as writer:
@@ -376,10 +378,36 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
             report = plausibility(qpos[tail], entry.dt, model, BodyKinematics(
                 model, kinematics.xpos[tail], kinematics.xquat[tail], kinematics.xipos[tail]))
             report.update(context_frames=len(head), continuation_frames=steps, sample_index=k)
+            sample_id = f"{clip_id}_from{frame}_sample{k:02d}"
             writer.add(Clip(
-                f"{clip_id}_from{frame}_sample{k:02d}", entry.dt, arrays,
+                sample_id, entry.dt, arrays,
                 source={"path": entry.source.get("path"), "format": "sample",
                         "context_clip": clip_id, "context_start": start, "context_end": frame,
                         "temperature": config.temperature, "seed": config.seed},
                 report=report, license=entry.license, citation=entry.citation))
+            views.append(MotionView.of_arrays(sample_id, arrays, entry.dt, len(head)))
+    real = dataset.read_clip(clip_id, ["position", "quaternion", "body_positions"])
+    first = start if config.include_context else frame
+    real_view = MotionView.of_arrays(
+        f"{clip_id} (real)", {k: v[first:frame + steps] for k, v in real.arrays.items()},
+        entry.dt)
+    write_sample_figures(out, views, real_view)
     return out
+
+
+FIGURES_DIR = "figures"
+
+
+def write_sample_figures(out: Path, views: Sequence[MotionView], real: MotionView
+                         ) -> list[Path]:
+    """Per sample, ``OUT/figures/<sample>_paths.png`` (its root path from above beside the real
+    clip's over the same frames) and ``OUT/figures/<sample>_filmstrip.png``."""
+    from mocapkit.plots.motion import plot_filmstrip, plot_root_paths
+
+    folder = Path(out) / FIGURES_DIR
+    folder.mkdir(exist_ok=True)
+    written = []
+    for view in views:
+        written.append(plot_root_paths([real, view], folder / f"{view.label}_paths.png"))
+        written.append(plot_filmstrip(view, folder / f"{view.label}_filmstrip.png"))
+    return written

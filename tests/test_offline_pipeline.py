@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import invoke, one_line, read_log
+from cli_helpers import assert_picture, invoke, one_line, read_log
 from conftest import collect_and_import
 from mocapkit.data.latents import check_encodes
 from mocapkit.models.prior import LatentPrior, PriorConfig
@@ -94,6 +94,7 @@ def test_train_bc_writes_the_run_and_beats_zeros_on_training_data(bc_run, antmaz
     assert [int(r["step"]) for r in rows] == list(range(10, 61, 10))
     assert rows[-1]["val_action_error"] and rows[-1]["val_action_error_zero"]
     assert float(rows[-1]["loss"]) < float(rows[0]["loss"])
+    assert_picture(bc_run / "curves.png")
     trained = load_run(bc_run)
     assert isinstance(trained.model, OfflineBC) and not trained.model.training
     assert trained.provenance[provenance.DATA_MANIFEST] == dataset.manifest_sha256

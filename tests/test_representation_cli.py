@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import invoke, one_line, read_log
+from cli_helpers import assert_picture, invoke, one_line, read_log
 from mocapkit.data.latents import latent_provenance
 from mocapkit.data.windows import MotionWindows
 from mocapkit.kinematics import v2020
@@ -93,6 +93,7 @@ def test_train_vae_writes_config_checkpoints_metrics_and_log(vae_run, data):
                 "val_joint_angle_error_deg"):
         assert np.isfinite(metrics[key]) and metrics[key] > 0, key
     assert [int(r["step"]) for r in read_log(vae_run)] == list(range(1, 7))
+    assert_picture(vae_run / "curves.png")  # train and validation curves against steps
     # the VAE normalizes with the dataset's manifest statistics
     mean, std = Dataset.open(data).stats("vae_features").normalization()
     model = load_run(vae_run).model
@@ -204,6 +205,7 @@ def test_train_prior_reports_nll_and_baselines_with_provenance(prior_run, latent
                 "baseline_fitted_gaussian_nll_per_dim"):
         assert np.isfinite(metrics[key]), key
     assert metrics["val_frames"] > 0
+    assert_picture(prior_run / "curves.png")
     config = json.loads((prior_run / "config.json").read_text())
     assert config["latents"] == str(latents.resolve())
     assert config["model"]["latent_dim"] == 4 and config["model"]["num_components"] == 2
@@ -259,6 +261,18 @@ def test_sample_writes_valid_continuations_with_plausibility(work, prior_run, va
         prior_run).checkpoint_sha256
     settings = samples.manifest.config["sample"]  # --vae / --data from the prior's latents
     assert (settings["vae"], settings["data"]) == (str(vae_run.resolve()), str(data.resolve()))
+    for clip_id in samples.clip_ids:  # per sample: its root path beside the real clip's, and
+        assert_picture(out / "figures" / f"{clip_id}_paths.png")  # a filmstrip
+        assert_picture(out / "figures" / f"{clip_id}_filmstrip.png", min_width=800)
+
+
+def test_plot_draws_any_motion_clip(data, tmp_path):
+    invoke("plot", data, "--out", tmp_path / "first.png")
+    assert_picture(tmp_path / "first.png", min_width=800, min_height=500)
+    invoke("plot", data, "--clip", "SYN_A", "--out", tmp_path / "a.png")
+    assert_picture(tmp_path / "a.png", min_width=800, min_height=500)
+    assert "no such clip" in one_line(invoke("plot", data, "--clip", "NOPE", "--out",
+                                             tmp_path / "b.png", code=2))
 
 
 def test_sample_is_reproducible_and_can_omit_the_context(work, prior_run):

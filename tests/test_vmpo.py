@@ -14,7 +14,7 @@ import pytest
 import torch
 from conftest import free_port
 import torch.multiprocessing as mp
-from cli_helpers import read_log
+from cli_helpers import assert_picture, read_log
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
@@ -305,6 +305,7 @@ def test_train_lowlevel_command_writes_the_run_and_checks_provenance(clips, tmp_
                 "zero_action_episode_length"):
         assert np.isfinite(metrics[key]), key
     assert metrics["eval_episodes"] == 2 and metrics["steps"] == 2
+    assert_picture(run / "curves.png")
     state = load_checkpoint(run / "checkpoints" / "final.pt")
     assert state["provenance"]["data_manifest_sha256"] == Dataset.open(data).manifest_sha256
 

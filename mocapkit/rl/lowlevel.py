@@ -81,6 +81,7 @@ class LowLevelTrainConfig(TrainConfig):
 
     kind: typing.ClassVar[str] = "lowlevel"
     large_work: typing.ClassVar[bool] = False  # small-batch acting: scale out with processes
+    step_unit: typing.ClassVar[str] = "V-MPO updates"
 
     def __post_init__(self) -> None:
         super().__post_init__()

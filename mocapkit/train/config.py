@@ -43,6 +43,8 @@ class TrainConfig:
     kind: typing.ClassVar[str] = "train"
     large_work: typing.ClassVar[bool] = True
     """Whether a step is large enough to use several threads (the thread rule)."""
+    step_unit: typing.ClassVar[str] = "optimizer steps"
+    """What a step is (the x axis of RUN/curves.png)."""
 
     def __post_init__(self) -> None:
         check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),

@@ -6,7 +6,8 @@ the prepared `RunDir`, ``ctx`` this process's `DistContext`; it trains (usually 
 `loop.train_loop`), evaluates, and returns the figures of RUN/metrics.json on rank 0 ({} on other
 ranks). `train(fit, config, data, out)` runs any of them the same way: it joins torchrun's
 process group when there is one, holds OUT's output lock (rank 0), checks that OUT is new or
-resumable, applies the thread rule, writes config.json, fits and writes metrics.json.
+resumable, applies the thread rule, writes config.json, fits and writes metrics.json and the
+learning curves (RUN/curves.png, `curves.plot_curves`).
 
 Each trainer also has a ``load(run, device)`` that returns a `TrainedRun` (its model in eval
 mode, the config, the provenance and checkpoint it came from); `mocapkit.runs.load_run` picks
@@ -27,6 +28,7 @@ from mocapkit import threads
 from mocapkit.fileio import sha256_file
 from mocapkit.outputs import output_lock
 from mocapkit.train.config import TrainConfig
+from mocapkit.train.curves import CURVES_NAME, plot_curves
 from mocapkit.train.distributed import DistContext, barrier, setup_distributed
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 
@@ -60,6 +62,10 @@ def train(fit: Fit, config: TrainConfig, data: Any, out: str | Path, *, resume: 
         metrics = fit(config, data, run, ctx)
         if ctx.is_main:
             run.write_metrics(metrics)
+            if run.log_path.is_file():
+                plot_curves(run.log_path, run.path / CURVES_NAME,
+                            x_label=type(config).step_unit, title=f"{run.path.name} "
+                            f"({type(config).kind})")
     return metrics if ctx.is_main else {}
 
 
