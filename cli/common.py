@@ -23,6 +23,25 @@ EXIT_USAGE = 2  # bad flags, existing output, ...
 
 console = Console()
 err_console = Console(stderr=True)
+
+
+def _no_type_for_flags() -> None:
+    """Typer's rich help shows ``<bool>`` after every on/off flag, which takes no value: show no
+    type for flags (the one change mocapkit makes to typer's rendering)."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    if getattr(shown, "mocapkit", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else shown(self, ctx)
+
+    display_type_rich.mocapkit = True
+    TyperOption.display_type_rich = display_type_rich
+
+
+_no_type_for_flags()
 debug = False
 """Whether the running command was given ``--debug`` (set by `command`)."""
 

@@ -29,7 +29,7 @@ def convert(
                                f"{', '.join(subset_names())}."),
     exclude: Path = typer.Option(None, "--exclude", help="Text file of clip ids to leave out."),
     asf: Path = typer.Option(None, "--asf", help="ASF skeleton for AMC files (default: "
-                                                 "<subject>.asf beside each AMC)."),
+                                                 "SUBJECT.asf beside each AMC)."),
     source_fps: float = typer.Option(120.0, "--source-fps", help="AMC frame rate in Hz."),
     canonicalize: bool = typer.Option(False, "--canonicalize", help="Start every clip at the "
                                       "origin facing +x (default: keep position and heading)."),

@@ -25,7 +25,7 @@ app = typer.Typer(
 def collect(
     env_id: str = typer.Argument(..., help="AntMaze_* (e.g. AntMaze_Medium_Diverse_GR-v4) or "
                                            "FrankaKitchen-v1."),
-    episodes: int = typer.Option(..., "--episodes", "-n", min=1, help="Episodes to record."),
+    episodes: int = typer.Option(..., "--episodes", min=1, help="Episodes to record."),
     max_steps: int = typer.Option(..., "--max-steps", "-T", min=1, help="Steps per episode at "
                                   "most (the env's time limit or termination may end it first)."),
     dataset_id: str = typer.Option(..., "--dataset-id", help="Minari id to create, "
@@ -36,21 +36,22 @@ def collect(
     prior: Path = typer.Option(None, "--prior", help="A `train prior` run on the policy's "
                                "latents: sample the latents from it."),
     temperature: float = typer.Option(1.0, "--temperature", help="Prior sampling temperature."),
-    seed: int = typer.Option(0, "--seed", help="Episode i resets with seed + i; the policy's "
-                             "sampler is seeded with it."),
+    seed: int = typer.Option(None, "--seed", help="Episode i resets with seed + i (default "
+                             "0); the policy's sampler is seeded with it."),
 ) -> None:
     """Record environment episodes into a local Minari dataset (for tests and your own data).
 
     AntMaze v4 runs with D4RL's continuing_task=True, reset_target=False; FrankaKitchen-v1 with
     the mixed tasks (microwave, kettle, bottom burner, light switch).
 
-    Example: mocapkit d4rl collect FrankaKitchen-v1 -n 10 -T 280 --dataset-id local/kitchen-v0
+    Example: mocapkit d4rl collect FrankaKitchen-v1 --episodes 10 -T 280 --dataset-id
+    local/kitchen-v0
     """
     from mocapkit.pipelines.offline import collect_episodes
 
     with progress_bar("collecting", "episodes") as progress:
         folder = collect_episodes(env_id, episodes, max_steps, dataset_id, policy=policy,
-                                  prior=str(prior) if prior else None, seed=seed,
+                                  prior=str(prior) if prior else None, seed=seed or 0,
                                   progress=progress, temperature=temperature)
     console.print(f"collected {episodes} episodes of {env_id} -> Minari dataset {dataset_id} "
                   f"({folder})", highlight=False)
@@ -74,11 +75,11 @@ def generate(
     policy: str = typer.Option("random", "--policy", help="random (uniform actions) or a "
                                "goal-reaching ant policy RUN (mocapkit.rl.antgoal); the policy "
                                "mocapkit ships becomes the default once it is packaged."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Episode i resets with seed + i and "
-                             "draws its noise from its own generator."),
-    envs: int = typer.Option(1, "--envs", min=1, help="Environments stepped in parallel "
-                             "processes (up to the number of cores); the same seed and --envs "
-                             "give identical arrays."),
+    seed: int = typer.Option(None, "--seed", min=0, help="Episode i resets with seed + i "
+                             "(default 0) and draws its noise from its own generator."),
+    envs: int = typer.Option(None, "--envs", min=1, help="Environments stepped in parallel "
+                             "processes (default 1; up to the number of cores); the same seed "
+                             "and --envs give identical arrays."),
     action_noise: float = typer.Option(0.2, "--action-noise", min=0.0, help="Std of the "
                                        "Gaussian noise added to every action before clipping "
                                        "to [-1, 1]."),
@@ -107,7 +108,8 @@ def generate(
                  if family == "kitchen" else "")
         raise UsageError(f"d4rl generate makes antmaze datasets, not {family!r}{extra}")
     config = GenerateConfig(maze=maze, dataset_id=dataset_id, samples=samples, mode=mode,
-                            policy=policy, seed=seed, envs=envs, action_noise=action_noise,
+                            policy=policy, seed=seed or 0, envs=envs or 1,
+                            action_noise=action_noise,
                             split_on_success=split_on_success)
     bar = Progress("generating", samples, unit="samples")
     try:
@@ -164,7 +166,7 @@ def train_bc(
                                   ">= 10, else each episode's last 10 %)."),
     checkpoint_every: int = train_cli.CHECKPOINT_EVERY, eval_every: int = train_cli.EVAL_EVERY,
     log_every: int = train_cli.LOG_EVERY, workers: int = train_cli.WORKERS,
-    threads: int = train_cli.THREADS,
+    keep_checkpoints: int = train_cli.KEEP_CHECKPOINTS, threads: int = train_cli.THREADS,
 ) -> None:
     """Train the encoder (next 5 observations -> latent) and the latent-conditioned BC policy
     jointly on an offline dataset (paper App. C.6: 0.2M steps, batch 256, Adam 3e-4, KL 1e-3;
@@ -197,7 +199,7 @@ def train_bc(
     config = replace_config(base, steps=steps, batch_size=batch_size, lr=lr, seed=seed,
                             device=device, val_clips=val_clips, checkpoint_every=checkpoint_every,
                             eval_every=eval_every, log_every=log_every, num_workers=workers,
-                            threads=threads)
+                            keep_checkpoints=keep_checkpoints, threads=threads)
     from mocapkit.pipelines.offline import train_bc_stage
 
     train_cli.run_trainer(lambda ctx: train_bc_stage(config, data, run, resume=resumed, ctx=ctx),
@@ -207,20 +209,22 @@ def train_bc(
 @app.command("eval")
 @command(writes=True, reads=True)
 def eval_(
-    policy: Path = typer.Option(..., "--policy", help="train bc run directory."),
+    policy: str = typer.Option(..., "--policy", help="A train bc RUN."),
     prior: Path = typer.Option(None, "--prior", help="train prior run on this policy's "
                                "latents: adds prior-sampled latents as a source."),
-    episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Episodes per latent "
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes per latent "
                                  "source."),
-    seed: int = typer.Option(0, "--seed", help="Episode i resets with seed + i (the same "
-                             "episodes for every source); the prior's sampling is seeded too."),
+    seed: int = typer.Option(None, "--seed", help="Episode i resets with seed + i (default 0; "
+                             "the same episodes for every source); the prior's sampling is "
+                             "seeded too."),
     data: Path = typer.Option(None, "--data", "-d", help="Offline dataset whose episodes are "
                               "re-enacted (default: the one the policy was trained on)."),
     max_steps: int = typer.Option(None, "--max-steps", "-T", min=1, help="Steps per episode "
                                   "at most (default: the environment's time limit)."),
     temperature: float = typer.Option(1.0, "--temperature", min=0.0, help="Prior sampling "
                                       "temperature (0: most likely component's mean)."),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda for the networks."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda for the networks."),
 ) -> None:
     """Roll a trained policy out in the real environment: latents re-enacted from dataset
     episodes (the encoder on their futures) and, with --prior, sampled from the prior.
@@ -228,7 +232,7 @@ def eval_(
     Prints a table and writes RUN/eval.json: success_rate (AntMaze), completed_subtasks_mean
     (Kitchen), return_mean and episodes per latent source.
 
-    Example: mocapkit d4rl eval --policy runs/antmaze-bc --prior runs/antmaze-prior -n 20
+    Example: mocapkit d4rl eval --policy runs/antmaze-bc --prior runs/antmaze-prior --episodes 20
     """
     from rich.table import Table
 
@@ -236,11 +240,11 @@ def eval_(
     from mocapkit.pipelines.offline import evaluate_policy
     from mocapkit.train.distributed import resolve_device
 
-    report = evaluate_policy(policy, prior, episodes=episodes, seed=seed, data=data,
-                      max_steps=max_steps, temperature=temperature,
-                      device=str(resolve_device(device)),
-                      progress=lambda name: console.print(f"rolling out: {name} latents",
-                                                          highlight=False))
+    report = evaluate_policy(policy, prior, episodes=episodes, seed=seed or 0, data=data,
+                             max_steps=max_steps, temperature=temperature,
+                             device=str(resolve_device(device)),
+                             progress=lambda name: console.print(
+                                 f"rolling out: {name} latents", highlight=False))
     table = Table(title=f"{report['env_id']}: {episodes} episodes per latent source")
     for column in ("latents", "success rate", "completed subtasks", "return", "steps"):
         table.add_column(column, justify="left" if column == "latents" else "right")
@@ -250,7 +254,7 @@ def eval_(
                       _maybe(result.get("completed_subtasks_mean"), "{:.2f}"),
                       f"{result['return_mean']:.2f}", f"{sum(steps) / len(steps):.0f}")
     console.print(table)
-    console.print(f"-> {policy / EVAL_NAME}", highlight=False)
+    console.print(f"-> {Path(policy) / EVAL_NAME}", highlight=False)
 
 
 def _maybe(value: float | None, fmt: str) -> str:
@@ -272,7 +276,7 @@ def _run_offline(env: str, source: str, out: Path, stages: str | None, bc_steps:
                   f"{sum(o.status == 'skipped' for o in outcomes)} up to date", highlight=False)
 
 
-_SOURCE = typer.Option(..., "--source", help="Minari dataset id under $MINARI_DATASETS_PATH or a "
+_SOURCE = typer.Argument(..., help="Minari dataset id under $MINARI_DATASETS_PATH or a "
                        "dataset folder.")
 _OUT = typer.Option(..., "--out", "-o", help="Pipeline directory (created; re-runs continue it).")
 _STAGES = typer.Option(None, "--stages", help="Comma-separated subset of import, train_bc, "
@@ -282,7 +286,8 @@ _PRIOR_STEPS = typer.Option(None, "--prior-steps", min=1, help="Prior training s
                             "1,000,000).")
 _BATCH = typer.Option(None, "--bc-batch-size", min=1, help="BC batch (default 256).")
 _SEED = typer.Option(None, "--seed", help="Seed of both trainers (default 0).")
-_DEVICE = typer.Option(None, "--device", help="auto | cpu | cuda (default auto).")
+_DEVICE = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                       "cuda.")
 
 
 @command(writes=True, reads=True)
@@ -294,7 +299,7 @@ def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
     A re-run skips every finished stage whose inputs are unchanged; a killed training stage
     continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior.
 
-    Example: mocapkit run antmaze --source D4RL/antmaze/medium-diverse-v1 --out runs/antmaze
+    Example: mocapkit run antmaze D4RL/antmaze/medium-diverse-v1 --out runs/antmaze
     """
     _run_offline("antmaze", source, out, stages, bc_steps, prior_steps, bc_batch_size, seed,
                  device)
@@ -310,7 +315,7 @@ def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
     A re-run skips every finished stage whose inputs are unchanged; a killed training stage
     continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior.
 
-    Example: mocapkit run kitchen --source D4RL/kitchen/mixed-v2 --out runs/kitchen
+    Example: mocapkit run kitchen D4RL/kitchen/mixed-v2 --out runs/kitchen
     """
     _run_offline("kitchen", source, out, stages, bc_steps, prior_steps, bc_batch_size, seed,
                  device)

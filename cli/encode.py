@@ -16,11 +16,11 @@ def encode(
                               "the VAE was trained on)."),
     out: Path = typer.Option(..., "--out", "-o", help="New latent dataset directory."),
     format: str = typer.Option("both", "--format", help="Shard format: h5, mcap or both."),
-    device: str = typer.Option("cpu", "--device", help="cpu (bit-reproducible), cuda or auto."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
     allow_other_data: bool = typer.Option(False, "--allow-other-data", help="Encode a dataset "
                                           "the VAE was not trained on (default: a provenance "
                                           "error)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
 ) -> None:
     """Encode every clip whole (model in eval mode) into a `latent` dataset: per frame the
     posterior mean and std (pre-tanh) and latent = tanh(mean), same clip ids and frame counts
@@ -36,7 +36,7 @@ def encode(
 
     with progress_bar("encoding", "clips") as progress:
         path = encode_stage(model, data, out, formats=parse_formats(format), device=device,
-                            overwrite=overwrite, allow_other_data=allow_other_data,
+                            allow_other_data=allow_other_data,
                             progress=progress)
     latents = Dataset.open(path)
     console.print(f"encoded {len(latents.clips)} clips, {latents.manifest.total_frames:,} "

@@ -23,8 +23,8 @@ def _log(line: str) -> None:
 
 @command(writes=True, reads=True)
 def run_humanoid(
-    sources: list[Path] = typer.Option(..., "--source", "-s", help="Motion files or folders "
-                                       "(AMC, AMASS .npz, dm_control .h5); repeatable."),
+    sources: list[Path] = typer.Argument(..., help="Motion files or folders (AMC, AMASS .npz, "
+                                         "dm_control .h5, or a converted dataset's h5)."),
     out: Path = typer.Option(..., "--out", "-o", help="Pipeline directory (created, or "
                              "continued when it exists)."),
     stages: str = typer.Option(None, "--stages", help="Comma-separated subset of convert, "
@@ -40,22 +40,23 @@ def run_humanoid(
     val_clips: str = typer.Option(None, "--val-clips", help="Validation clips / frame ranges "
                                   "for the VAE and the prior (ID or ID:START-END, comma-sep)."),
     workers: int = typer.Option(1, "--workers", "-j", min=1, help="Conversion processes."),
-    seed: int = typer.Option(0, "--seed"),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    seed: int = typer.Option(None, "--seed", help="Seed of every stage (default 0)."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
 ) -> None:
     """The humanoid pipeline: convert -> train vae -> encode -> train prior -> sample ->
     train lowlevel, resumably (finished stages with unchanged inputs are skipped; a killed
     training stage continues from its checkpoint). Trainers use the paper's settings unless
     overridden.
 
-    Example: mocapkit run humanoid --source ~/data/cmu --subset cmu_locomotion_small --out runs/h
+    Example: mocapkit run humanoid ~/data/cmu --subset cmu_locomotion_small --out runs/h
     """
     from mocapkit.pipelines import humanoid
 
     overrides = {"val_clips": val_clips} if val_clips else {}
     config = humanoid.HumanoidConfig(
         sources=[str(s) for s in sources], out=str(out), subset=subset, workers=workers,
-        seed=seed, device=device,
+        seed=seed or 0, device=device,
         vae={**overrides, **({"steps": vae_steps} if vae_steps else {})},
         prior={**overrides, **({"steps": prior_steps} if prior_steps else {})},
         lowlevel={"steps": lowlevel_steps} if lowlevel_steps else {})
@@ -68,7 +69,8 @@ def quickstart(
     out: Path = typer.Option(..., "--out", "-o", help="Output directory (created)."),
     lowlevel: bool = typer.Option(False, "--lowlevel/--no-lowlevel", help="Also train a tiny "
                                   "V-MPO low-level policy (a few more minutes)."),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
 ) -> None:
     """The whole pipeline on the bundled 10 s CMU clip (subject 01, trial 01) in a few CPU
     minutes: convert -> train vae -> encode -> train prior -> sample, with small step counts.
@@ -168,7 +170,7 @@ def print_next_steps(out: Path) -> None:
         "  convert your own motion capture: mocapkit convert ~/cmu/subjects/01 --out "
         "data/v2020 (CMU: the subject's .asf beside its .amc files; AMASS: .npz files or "
         "folders; see datasets.md)",
-        "  train the whole pipeline on it: mocapkit run humanoid --source data/v2020 --out "
+        "  train the whole pipeline on it: mocapkit run humanoid ~/cmu/subjects/01 --out "
         "runs/mine --vae-steps 20000 --prior-steps 20000 (mocapkit run humanoid --help)",
     ]
     for line in lines:

@@ -8,7 +8,8 @@ import typer
 
 from mocapkit.cli.common import command
 from mocapkit.cli.train import (
-    CHECKPOINT_EVERY, DEVICE, LOG_EVERY, LR, OUT, RESUME, SEED, THREADS, resolve_run, run_trainer,
+    CHECKPOINT_EVERY, DEVICE, KEEP_CHECKPOINTS, LOG_EVERY, LR, OUT, RESUME, SEED, THREADS,
+    resolve_run, run_trainer,
 )
 
 
@@ -20,7 +21,7 @@ def train_lowlevel(
                                  "encode`); must encode --data. Optional with --policy comic."),
     out: Path = OUT, resume: Path = RESUME,
     steps: int = typer.Option(None, "--steps", min=1, help="V-MPO updates in total."),
-    envs: int = typer.Option(None, "--envs", "--batch-size", min=1,
+    envs: int = typer.Option(None, "--envs", min=1,
                              help="Environments per process = trajectories per update and "
                                   "process (paper: 160 in total)."),
     unroll: int = typer.Option(None, "--unroll", min=1, help="Steps per trajectory and update "
@@ -29,7 +30,7 @@ def train_lowlevel(
     hidden: int = typer.Option(None, "--hidden", min=1, help="Units per hidden layer "
                                "(paper: 1024)."),
     layers: int = typer.Option(None, "--layers", min=1, help="Hidden layers (paper: 4)."),
-    policy: str = typer.Option(None, "--policy", help="vmpo-latent (the paper's: conditioned "
+    policy: str = typer.Option(None, "--policy-kind", help="vmpo-latent (the paper's: conditioned "
                                "on the reference latent z_{t+k}) or comic (a CoMic-style "
                                "encoder over the next 5 reference frames)."),
     latent_offset: int = typer.Option(None, "--latent-offset", min=0,
@@ -42,7 +43,7 @@ def train_lowlevel(
     eval_every: int = typer.Option(None, "--eval-every", min=0, help="Updates between "
                                    "evaluations from clip starts logged to log.csv (0: at the "
                                    "end only)."),
-    threads: int = THREADS,
+    keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
 ) -> None:
     """Train the low-level tracking policy with V-MPO on the batched V2020 tracking env.
 
@@ -67,7 +68,7 @@ def train_lowlevel(
         base, steps=steps, batch_size=envs, lr=lr, seed=seed, device=device, hidden=hidden,
         layers=layers, policy=policy, latent_offset=latent_offset, time_limit=time_limit,
         checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
-        threads=threads,
+        keep_checkpoints=keep_checkpoints, threads=threads,
         **{"vmpo.unroll": unroll, "vmpo.target_update_period": target_update_period})
     run_trainer(lambda ctx: train_lowlevel_stage(data, latents, run, config, resume=resumed,
                                                  ctx=ctx), run, config.device)

@@ -20,30 +20,30 @@ def sample(
     context: str = typer.Option(..., "--context", help="CLIP_ID:FRAME: continue the clip from "
                                 "frame FRAME (0-based); the frames before it are the context."),
     seconds: float = typer.Option(..., "--seconds", "-s", help="Seconds to generate."),
-    n: int = typer.Option(4, "--n", "-n", min=1, help="Continuations to sample."),
+    count: int = typer.Option(4, "--count", min=1, help="Continuations to sample."),
     out: Path = typer.Option(..., "--out", "-o", help="New motion dataset directory."),
     temperature: float = typer.Option(1.0, "--temperature", min=0.0, help="Sampling "
                                       "temperature (0: the most likely component's mean)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the sampler."),
+    seed: int = typer.Option(None, "--seed", help="Seed of the sampler (default 0)."),
     context_frames: int = typer.Option(None, "--context-frames", min=1, help="Frames before "
                                        "FRAME encoded as context (default: the prior's "
                                        "seq_len)."),
     with_context: bool = typer.Option(True, "--with-context/--without-context", help="Write "
                                       "the real context frames before each continuation."),
     format: str = typer.Option("both", "--format", help="Shard format: h5, mcap or both."),
-    device: str = typer.Option("cpu", "--device", help="cpu, cuda or auto."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
 ) -> None:
-    """Continue a real clip with the latent prior, decode with the VAE, and write the N
+    """Continue a real clip with the latent prior, decode with the VAE, and write the COUNT
     continuations as a V2020 `motion` dataset (HDF5 + MCAP, viewable in Foxglove).
 
-    Clip <CLIP>_from<FRAME>_sample<k> holds the real context frames (unless
+    Clip CLIP_fromFRAME_sampleK holds the real context frames (unless
     --without-context), then the generated ones, the root integrated from the last context
     pose. Its report (the clip's "report" in OUT/manifest.json, summarised here) gives
     context_frames and the plausibility of the generated frames: joint-limit violations, foot
     skate, ground offset and penetration.
 
-    Example: mocapkit sample --prior runs/prior --context CMU_001_01:300 --seconds 5 --n 4
+    Example: mocapkit sample --prior runs/prior --context CMU_001_01:300 --seconds 5 --count 4
     --out runs/samples
     """
     from mocapkit.pipelines.representation import SampleConfig, sample_stage
@@ -51,12 +51,12 @@ def sample(
     from mocapkit.shards.writer import parse_formats
 
     config = SampleConfig(
-        prior=str(prior), out=str(out), context=context, seconds=seconds, num_samples=n,
+        prior=str(prior), out=str(out), context=context, seconds=seconds, num_samples=count,
         vae=str(vae) if vae else None, data=str(data) if data else None,
-        temperature=temperature, seed=seed, context_frames=context_frames,
+        temperature=temperature, seed=0 if seed is None else seed, context_frames=context_frames,
         include_context=with_context, device=device, formats=parse_formats(format))
     with console.status("sampling..."):
-        path = sample_stage(config, overwrite=overwrite)
+        path = sample_stage(config)
     manifest = Dataset.open(path).manifest
     table = Table(title=f"samples -> {path}", caption="limits: frames with a hinge out of "
                   "range, largest excess; feet: skate, offset to the floor, penetration")

@@ -33,8 +33,9 @@ RESUME = typer.Option(None, "--resume", help="RUN: continue that run exactly fro
 STEPS = typer.Option(None, "--steps", min=1, help="Optimiser steps in total.")
 BATCH_SIZE = typer.Option(None, "--batch-size", min=1, help="Windows per step and process.")
 LR = typer.Option(None, "--lr", min=0.0, help="Adam learning rate (after the linear warm-up).")
-SEED = typer.Option(None, "--seed", help="Seed of initialisation, batches and noise.")
-DEVICE = typer.Option(None, "--device", help="auto (CUDA when available), cpu or cuda.")
+SEED = typer.Option(None, "--seed", help="Seed of initialization, batches and noise (default 0; "
+                    "--resume keeps the run's).")
+DEVICE = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda.")
 VAL_CLIPS = typer.Option(None, "--val-clips", help="Validation frames: comma-separated ID or "
                          "ID:START-END (0-based, END exclusive); default a deterministic 10 % "
                          "(whole clips when there are >= 10, else each clip's last 10 %).")
@@ -44,7 +45,10 @@ CHECKPOINT_EVERY = typer.Option(None, "--checkpoint-every", min=1,
 EVAL_EVERY = typer.Option(None, "--eval-every", min=0, help="Steps between validation passes "
                           "logged to log.csv (0: at the end only).")
 LOG_EVERY = typer.Option(None, "--log-every", min=1, help="Steps between log.csv rows.")
-WORKERS = typer.Option(None, "--workers", min=0, help="DataLoader worker processes.")
+WORKERS = typer.Option(None, "--loader-workers", min=0, help="DataLoader worker processes "
+                       "(default 0: batches are made in the training process).")
+KEEP_CHECKPOINTS = typer.Option(None, "--keep-checkpoints", min=0, help="Step checkpoints kept "
+                                "besides final.pt (default 2; the newest are kept).")
 THREADS = typer.Option(None, "--threads", min=0, help="torch threads per process (0: by the "
                        "work's size and the CPUs other processes keep busy; see README).")
 
@@ -105,7 +109,7 @@ def vae(
                                     "(paper: 0.2)."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
-    threads: int = THREADS,
+    keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
 ) -> None:
     """Train the convolutional motion VAE (forward-kinematics loss) on a V2020 dataset.
 
@@ -126,7 +130,7 @@ def vae(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, window=window, warmup_steps=warmup_steps,
         checkpoint_every=checkpoint_every, eval_every=eval_every, log_every=log_every,
-        num_workers=workers, threads=threads,
+        num_workers=workers, keep_checkpoints=keep_checkpoints, threads=threads,
         **{"model.latent_dim": latent_dim, "model.kl_weight": kl_weight,
                                 "model.channels": channels, "model.num_res_blocks": res_blocks})
     run_trainer(lambda ctx: train_vae_stage(data, run, config, resume=resumed, ctx=ctx), run,
@@ -148,7 +152,7 @@ def prior(
                                          help="Entropy bonus weight."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
-    threads: int = THREADS,
+    keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
 ) -> None:
     """Train the causal Transformer mixture prior on an encoded-latent dataset.
 
@@ -175,8 +179,8 @@ def prior(
     config = replace_config(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, warmup_steps=warmup_steps, checkpoint_every=checkpoint_every,
-        eval_every=eval_every, log_every=log_every, num_workers=workers, threads=threads,
-        **{"model.seq_len": seq_len, "model.num_layers": layers, "model.d_model": d_model,
+        eval_every=eval_every, log_every=log_every, num_workers=workers,
+        keep_checkpoints=keep_checkpoints, threads=threads, **{"model.seq_len": seq_len, "model.num_layers": layers, "model.d_model": d_model,
            "model.num_components": components, "model.entropy_weight": entropy_weight})
     run_trainer(lambda ctx: train_prior_stage(latents, run, config, resume=resumed, ctx=ctx),
                 run, config.device)

@@ -136,20 +136,19 @@ def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainCo
 
 
 # -- encode -------------------------------------------------------------------------------------
-def check_new_output(out: Path, overwrite: bool, inputs: Sequence[Path]) -> None:
-    """Refuse an existing non-empty ``out`` (unless ``overwrite``) and an ``out`` that is one
-    of the inputs."""
+def check_new_output(out: Path, inputs: Sequence[Path]) -> None:
+    """Refuse an existing non-empty ``out`` and an ``out`` that is one of the inputs."""
     for path in inputs:
         if out.resolve() == Path(path).resolve():
             raise UsageError(f"--out {out} is an input of this command")
-    if is_occupied(out) and not overwrite:
-        raise UsageError(f"--out {out} exists and is not empty: choose another --out or pass "
-                         "--overwrite")
+    if is_occupied(out):
+        raise UsageError(f"--out {out} exists and is not empty: choose another --out (or "
+                         "delete it)")
 
 
 @writes("out")
 def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path, *,
-                 formats: Sequence[str] = FORMATS, device: str = "cpu", overwrite: bool = False,
+                 formats: Sequence[str] = FORMATS, device: str = "auto",
                  allow_other_data: bool = False, progress: Progress | None = None) -> Path:
     """Encode ``data`` with the model of ``model_run`` into a latent dataset at ``out``.
 
@@ -170,13 +169,13 @@ def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path
         if data is None:
             raise UsageError("--data is required with an offline (bc) encoder")
         dataset = open_dataset(data, "offline", "--data")
-        check_new_output(out, overwrite, [dataset.root, run])
+        check_new_output(out, [dataset.root, run])
         encode_offline(trained, dataset, out, formats=tuple(formats), progress=progress)
         return out
     data = input_path(data, trained.config.data,
                        f"--data is required: {run} does not record its training dataset")
     dataset = open_dataset(data, "motion", "--data")
-    check_new_output(out, overwrite, [dataset.root, run])
+    check_new_output(out, [dataset.root, run])
     if not allow_other_data:
         try:
             _run_provenance_check(trained.provenance,
@@ -256,7 +255,7 @@ class SampleConfig:
     seed: int = 0
     context_frames: int | None = None  # frames before FRAME encoded; default the prior's seq_len
     include_context: bool = True  # write the real context frames before each continuation
-    device: str = "cpu"
+    device: str = "auto"
     formats: tuple[str, ...] = FORMATS
 
 
@@ -314,7 +313,7 @@ def check_sample_provenance(prior: TrainedRun, vae: TrainedRun, dataset: Dataset
 
 
 @writes("config.out")
-def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
+def sample_stage(config: SampleConfig) -> Path:
     """Continue a real clip with the prior, decode with the VAE and write the continuations as
     a V2020 `motion` dataset at ``config.out``: clip ``<CLIP>_from<FRAME>_sample<k>`` holds the
     context (``include_context``: the real frames FRAME - C .. FRAME - 1) then
@@ -339,7 +338,7 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
         check_encodes(Dataset.open(latents), dataset)
     check_sample_provenance(prior, vae, dataset, config.prior, config.vae)
     out = Path(config.out)
-    check_new_output(out, overwrite, [dataset.root, Path(config.prior), Path(config.vae)])
+    check_new_output(out, [dataset.root, Path(config.prior), Path(config.vae)])
 
     clip_id, frame = parse_context(config.context)
     if clip_id not in dataset.clip_ids:

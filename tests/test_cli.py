@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -11,6 +12,7 @@ from typer.testing import CliRunner
 
 from mocapkit import __version__
 from mocapkit.cli.app import app
+from conftest import REPO
 
 runner = CliRunner()
 COMMANDS = ("convert", "merge", "inspect", "validate", "export", "doctor", "train", "encode",
@@ -107,3 +109,54 @@ def test_doctor_reports_a_failing_check():
 
     result = doctor._guarded("probe", broken)
     assert not result.ok and "RuntimeError: simulated break" in result.detail
+
+
+def _leaf_commands():
+    """(path, click command) of every leaf command."""
+    import typer
+
+    def walk(group, prefix=()):
+        for name, command in group.commands.items():
+            if hasattr(command, "commands"):
+                yield from walk(command, prefix + (name,))
+            else:
+                yield prefix + (name,), command
+    return list(walk(typer.main.get_command(app)))
+
+
+def test_one_flag_vocabulary():
+    """Same long name = same type and default (required options aside) in every command; one
+    short alias = one long name; every flag used by several commands has a row in the README's
+    flag table."""
+    from collections import defaultdict
+
+    from typer.core import TyperArgument
+
+    types, defaults, shorts, users = (defaultdict(set) for _ in range(4))
+    for path, command in _leaf_commands():
+        for param in command.params:
+            if isinstance(param, TyperArgument):
+                continue
+            long = next(o for o in param.opts + param.secondary_opts if o.startswith("--"))
+            users[long].add(path)
+            types[long].add(param.bare_type())
+            if not param.required:
+                defaults[long].add(repr(param.default))
+            for short in (o for o in param.opts if not o.startswith("--")):
+                shorts[short].add(long)
+    assert {k: v for k, v in types.items() if len(v) > 1} == {}
+    assert {k: v for k, v in defaults.items() if len(v) > 1} == {}
+    assert {k: v for k, v in shorts.items() if len(v) > 1} == {}
+    readme = (REPO / "README.md").read_text()
+    shared = sorted(name for name, paths in users.items() if len(paths) > 1)
+    missing = [name for name in shared if f"| `{name}" not in readme]
+    assert not missing, f"flags shared by several commands without a README row: {missing}"
+
+
+def test_every_command_has_a_readme_row_and_help_keeps_its_placeholders():
+    readme = (REPO / "README.md").read_text()
+    for path, command in _leaf_commands():
+        assert f"| `mocapkit {' '.join(path)}" in readme, f"no README row for {path}"
+        texts = [command.help or ""] + [getattr(p, "help", "") or "" for p in command.params]
+        # markdown help rendering drops <...> as HTML: placeholders are written in capitals
+        assert not [t for t in texts if re.search(r"<[A-Za-z][^<>]*>", t)], path

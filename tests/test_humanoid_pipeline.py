@@ -65,7 +65,7 @@ def test_pipeline_runs_every_stage_then_skips_them(source, tmp_path):
 
 
 def test_unknown_stage_is_a_usage_error(source, tmp_path):
-    result = runner.invoke(app, ["run", "humanoid", "--source", str(source), "--out",
+    result = runner.invoke(app, ["run", "humanoid", str(source), "--out",
                                  str(tmp_path / "o"), "--stages", "convert,dance"])
     assert result.exit_code == 2 and "dance" in result.output
 

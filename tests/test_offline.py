@@ -179,10 +179,10 @@ def test_cli_collect_and_import(minari_root, tmp_path):
     result = runner.invoke(app, ["d4rl", "collect", ANTMAZE, "--episodes", "2", "--max-steps",
                                  "7", "--dataset-id", "cli/antmaze-v0", "--seed", "1"])
     assert result.exit_code == 0, result.output
-    again = runner.invoke(app, ["d4rl", "collect", ANTMAZE, "-n", "1", "-T", "3",
+    again = runner.invoke(app, ["d4rl", "collect", ANTMAZE, "--episodes", "1", "-T", "3",
                                 "--dataset-id", "cli/antmaze-v0"])
     assert again.exit_code == 2 and "already exists" in again.output
-    bad = runner.invoke(app, ["d4rl", "collect", "CartPole-v1", "-n", "1", "-T", "3",
+    bad = runner.invoke(app, ["d4rl", "collect", "CartPole-v1", "--episodes", "1", "-T", "3",
                               "--dataset-id", "cli/cartpole-v0"])
     assert bad.exit_code == 2 and "unsupported environment" in bad.output
     # a dataset folder works as SOURCE as well as an id

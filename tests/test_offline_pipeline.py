@@ -212,7 +212,7 @@ def test_d4rl_eval_in_the_real_kitchen(kitchen, tmp_path, monkeypatch):
     invoke("train", "bc", "--data", kitchen, "--out", run, "--steps", 2, "--batch-size", 8,
            "--device", "cpu")
     monkeypatch.chdir(tmp_path)
-    invoke("d4rl", "eval", "--policy", "bc", "-n", 1, "-T", 6)  # a relative RUN
+    invoke("d4rl", "eval", "--policy", "bc", "--episodes", 1, "-T", 6)  # a relative RUN
     report = json.loads((run / "eval.json").read_text())
     source = report["sources"]["reenactment"]
     assert report["policy_run"] == str(run.resolve()) and report["prior_run"] is None
@@ -242,11 +242,11 @@ def test_a_prior_of_another_encoder_is_a_clear_error(bc_run, prior_run, antmaze,
     other = tmp_path / "other-bc"
     invoke("train", "bc", "--data", antmaze, "--out", other, "--steps", 2, "--seed", 1,
            "--device", "cpu")
-    result = invoke("d4rl", "eval", "--policy", other, "--prior", prior_run, "-n", 1, code=1)
+    result = invoke("d4rl", "eval", "--policy", other, "--prior", prior_run, "--episodes", 1, code=1)
     message = one_line(result)
     assert "different encoder checkpoint" in message and str(prior_run) in message
     assert not (other / "eval.json").exists()
-    swapped = invoke("d4rl", "eval", "--policy", bc_run, "--prior", other, "-n", 1, code=2)
+    swapped = invoke("d4rl", "eval", "--policy", bc_run, "--prior", other, "--episodes", 1, code=2)
     assert "is a bc run; expected a train prior run" in one_line(swapped)
 
 
@@ -280,7 +280,7 @@ def test_prior_latents_sample_over_the_latent_history():
 # -- mocapkit run antmaze ---------------------------------------------------------------------
 def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, antmaze, tmp_path):
     out = tmp_path / "pipe"
-    args = ["run", "antmaze", "--source", "pipe/antmaze-random-v0", "--out", out,
+    args = ["run", "antmaze", "pipe/antmaze-random-v0", "--out", out,
             "--bc-steps", 20, "--bc-batch-size", 16, "--prior-steps", 3, "--device", "cpu"]
     first = one_line(invoke(*args))
     for stage in ("import", "train_bc", "encode", "train_prior"):
@@ -302,13 +302,13 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     # more BC steps: train_bc continues its run (the first 20 steps' log rows are kept), and
     # everything downstream of the new checkpoint runs again
     log_before = read_log(out / "bc")
-    more = one_line(invoke(*args[:6], "--bc-steps", 30, *args[8:]))
+    more = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:]))
     assert "[import] up to date" in more and "[train_bc] running" in more
     assert "[encode] running" in more and "[train_prior] running" in more
     log_after = read_log(out / "bc")
     assert log_after[:len(log_before)] == log_before and log_after[-1]["step"] == "30"
     assert json.loads((out / "bc" / "metrics.json").read_text())["steps"] == 30
-    only = one_line(invoke(*args[:6], "--bc-steps", 30, *args[8:], "--stages", "encode"))
+    only = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:], "--stages", "encode"))
     assert "[encode] up to date" in only and "train_bc" not in only
     bad = invoke(*args, "--stages", "train_vae", code=2)
     assert "unknown stage" in one_line(bad)
@@ -316,7 +316,7 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     folder = minari_root / "pipe" / "antmaze-random-v0"
     folder.rename(tmp_path / "moved")
     try:
-        gone = one_line(invoke(*args[:6], "--bc-steps", 30, *args[8:]))
+        gone = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:]))
         assert gone.count("up to date, skipped") == 4
     finally:
         (tmp_path / "moved").rename(folder)

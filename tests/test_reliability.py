@@ -249,13 +249,13 @@ def test_train_vae_stops_within_2_s_and_resumes(dataset, tmp_path, point):
 
 def test_d4rl_collect_and_export_stop_within_2_s(dataset, tmp_path):
     env = {"MINARI_DATASETS_PATH": str(tmp_path / "minari")}
-    process = start("d4rl", "collect", "AntMaze_UMaze-v4", "-n", "1000", "-T", "1000",
+    process = start("d4rl", "collect", "AntMaze_UMaze-v4", "--episodes", "1000", "-T", "1000",
                     "--dataset-id", "test/interrupted-v0", env=env)
     time.sleep(8)  # well into the episodes
     seconds, err = interrupt(process, signal.SIGTERM)
     assert seconds < 2.0 and process.returncode == 143, err
     assert not (tmp_path / "minari" / "test" / "interrupted-v0").exists()
-    done = run("d4rl", "collect", "AntMaze_UMaze-v4", "-n", "2", "-T", "20",
+    done = run("d4rl", "collect", "AntMaze_UMaze-v4", "--episodes", "2", "-T", "20",
                "--dataset-id", "test/interrupted-v0", env=env)
     assert done.returncode == 0, done.stderr
 
@@ -312,7 +312,7 @@ def test_unreadable_shard_without_verification_is_one_line(dataset, tmp_path):
 
 def test_bad_dataset_id_is_a_usage_error(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    result = invoke("d4rl", "collect", "AntMaze_UMaze-v4", "-n", "1", "-T", "5",
+    result = invoke("d4rl", "collect", "AntMaze_UMaze-v4", "--episodes", "1", "-T", "5",
                     "--dataset-id", "badid", code=2)
     assert "namespace/name-vN" in one_line(result)
 

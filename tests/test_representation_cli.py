@@ -236,7 +236,7 @@ def test_prior_defaults_follow_the_encoder_kind(tmp_path):
 def test_sample_writes_valid_continuations_with_plausibility(work, prior_run, vae_run, data):
     out = work / "samples"
     result = invoke("sample", "--prior", prior_run, "--context", "SYN_A:40", "--seconds", "0.3",
-                    "--n", "2", "--out", out)
+                    "--count", "2", "--out", out)
     assert "SYN_A_from40" in result.output
     samples = Dataset.open(out)
     assert samples.kind == "motion" and samples.manifest.formats == ["h5", "mcap"]
@@ -276,7 +276,7 @@ def test_plot_draws_any_motion_clip(data, tmp_path):
 
 
 def test_sample_is_reproducible_and_can_omit_the_context(work, prior_run):
-    args = ["sample", "--prior", prior_run, "--context", "SYN_B:30", "--seconds", "0.15", "--n",
+    args = ["sample", "--prior", prior_run, "--context", "SYN_B:30", "--seconds", "0.15", "--count",
             "1", "--seed", "3"]
     invoke(*args, "--out", work / "s1")
     invoke(*args, "--out", work / "s2", "--without-context")

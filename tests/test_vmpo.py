@@ -316,8 +316,8 @@ def test_train_lowlevel_command_writes_the_run_and_checks_provenance(clips, tmp_
                            + args[8:])
     assert result.exit_code == 1 and "different data manifest" in result.output, result.output
     result = runner.invoke(app, args[:5] + [str(latents), "--out", str(tmp_path / "bad"),
-                                            "--policy", "bogus"] + args[8:])
-    assert result.exit_code == 2 and "--policy" in result.output
+                                            "--policy-kind", "bogus"] + args[8:])
+    assert result.exit_code == 2 and "--policy-kind" in result.output
 
     # resume extends the run; the frozen policy acts
     result = runner.invoke(app, ["train", "lowlevel", "--resume", str(run), "--steps", "3"])

@@ -38,7 +38,7 @@ def encode_offline(trained, dataset: str | Path | Dataset, out: str | Path, *,
     Encodes on the model's device. The manifest's provenance is `latent_provenance` (source
     manifest sha256, encoder run, kind ``bc``, checkpoint sha256). An existing ``out`` is
     replaced once the new dataset is complete (refusing it is the caller's choice: `mocapkit
-    encode` does unless --overwrite). UsageError when the model is not an encoder + BC;
+    encode` does). UsageError when the model is not an encoder + BC;
     InputError when the dataset's observations do not fit the encoder.
     """
     model = trained.model

@@ -86,7 +86,7 @@ class LowLevelTrainConfig(TrainConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.policy not in POLICIES:
-            raise UsageError(f"--policy must be one of {', '.join(POLICIES)}, not {self.policy!r}")
+            raise UsageError(f"--policy-kind must be one of {', '.join(POLICIES)}, not {self.policy!r}")
         check_fields(self, hidden=at_least(1), layers=at_least(1),
                      latent_dim=optional(at_least(1)), latent_offset=at_least(0),
                      termination_threshold=above(0.0), time_limit=optional(above(0.0)),
