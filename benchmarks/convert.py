@@ -20,13 +20,13 @@ import json
 import tempfile
 from pathlib import Path
 
-from timing import best_time
-
 from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.pipelines.convert import ConvertConfig, SourceFile, convert_file
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.cmu import bundled_clip
 from mocapkit.sources.synthetic import smooth_random_motion, write_smplh
+
+from timing import best_time
 
 SHARED_CMU = Path(__file__).resolve().parents[2] / "shared" / "data" / "cmu"
 

@@ -15,8 +15,8 @@ Usage: ``python benchmarks/lowlevel.py [--envs 16] [--updates 20] [--sizes 256,1
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import csv
+import dataclasses
 import json
 import tempfile
 import time

@@ -26,8 +26,9 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from timing import best_rate
 import torch
+
+from timing import best_rate
 
 ENV_ID = "AntMaze_Medium_Diverse_GR-v4"
 DATASET_ID = "bench/antmaze-random-v0"

@@ -16,13 +16,14 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from timing import best_rate
 
 from mocapkit.data.windows import MotionWindows
 from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
-from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DatasetWriter
+from mocapkit.sources.synthetic import synthetic_clip
+
+from timing import best_rate
 
 WINDOW, BATCH = 256, 128
 WINDOW_FEATURES = ["qpos", "body_positions"]

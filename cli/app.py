@@ -8,7 +8,17 @@ import typer
 
 from mocapkit import __version__
 from mocapkit.cli import (
-    convert, d4rl, datasets, doctor, encode, humanoid, lowlevel, plot, run, sample, train,
+    convert,
+    d4rl,
+    datasets,
+    doctor,
+    encode,
+    humanoid,
+    lowlevel,
+    plot,
+    run,
+    sample,
+    train,
 )
 
 app = typer.Typer(

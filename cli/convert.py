@@ -11,7 +11,13 @@ from rich.table import Table
 
 from mocapkit.cli import common
 from mocapkit.cli.common import (
-    EXIT_OK, EXIT_REJECTED, command, console, err_console, fail, progress_bar,
+    EXIT_OK,
+    EXIT_REJECTED,
+    command,
+    console,
+    err_console,
+    fail,
+    progress_bar,
 )
 from mocapkit.errors import UsageError
 from mocapkit.sources.subsets import subset_names

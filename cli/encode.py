@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+
 from mocapkit.cli.common import command, console, progress_bar
 
 

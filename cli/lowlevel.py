@@ -8,8 +8,17 @@ import typer
 
 from mocapkit.cli.common import command
 from mocapkit.cli.train import (
-    CHECKPOINT_EVERY, DEVICE, KEEP_CHECKPOINTS, LOG_EVERY, LR, OUT, RESUME, SEED, THREADS,
-    resolve_run, run_trainer,
+    CHECKPOINT_EVERY,
+    DEVICE,
+    KEEP_CHECKPOINTS,
+    LOG_EVERY,
+    LR,
+    OUT,
+    RESUME,
+    SEED,
+    THREADS,
+    resolve_run,
+    run_trainer,
 )
 
 

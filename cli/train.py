@@ -180,7 +180,8 @@ def prior(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, warmup_steps=warmup_steps, checkpoint_every=checkpoint_every,
         eval_every=eval_every, log_every=log_every, num_workers=workers,
-        keep_checkpoints=keep_checkpoints, threads=threads, **{"model.seq_len": seq_len, "model.num_layers": layers, "model.d_model": d_model,
+        keep_checkpoints=keep_checkpoints, threads=threads,
+        **{"model.seq_len": seq_len, "model.num_layers": layers, "model.d_model": d_model,
            "model.num_components": components, "model.entropy_weight": entropy_weight})
     run_trainer(lambda ctx: train_prior_stage(latents, run, config, resume=resumed, ctx=ctx),
                 run, config.device)

@@ -111,7 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     from mocapkit.kinematics.plausibility import plausibility
     from mocapkit.pipelines.convert import ConvertConfig, run_convert
     from mocapkit.pipelines.representation import (
-        SampleConfig, default_prior_config, encode_stage, sample_stage, train_prior_stage,
+        SampleConfig,
+        default_prior_config,
+        encode_stage,
+        sample_stage,
+        train_prior_stage,
         train_vae_stage,
     )
     from mocapkit.shards.dataset import Dataset

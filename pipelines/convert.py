@@ -28,10 +28,9 @@ from mocapkit.clip import Clip
 from mocapkit.errors import InputError, MocapkitError, UsageError
 from mocapkit.fileio import sha256_file, sha256_json
 from mocapkit.interrupts import raise_if_pending
-from mocapkit.outputs import writes
-from mocapkit.kinematics import motion_arrays
-from mocapkit.kinematics import v2020
+from mocapkit.kinematics import motion_arrays, v2020
 from mocapkit.kinematics.resample import check_dt
+from mocapkit.outputs import writes
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DEFAULT_SHARD_BYTES, FORMATS, DatasetWriter, is_dataset
 from mocapkit.sources import ids
@@ -294,8 +293,8 @@ def _reshard_dm_control(source: SourceFile, config: ConvertConfig) -> Iterator[C
     kept exactly (a pure re-shard); at another dt qpos is resampled and features recomputed."""
     import h5py
 
-    from mocapkit.kinematics.vae_features import vae_features
     from mocapkit.kinematics.resample import resample_qpos
+    from mocapkit.kinematics.vae_features import vae_features
     from mocapkit.shards import dm_control_h5
     from mocapkit.sources.base import CMU_CITATION, CMU_LICENSE
 

@@ -23,25 +23,38 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from mocapkit import provenance as prov
 from mocapkit.data.latents import latent_dim
 from mocapkit.errors import InputError
 from mocapkit.fileio import sha256_file, write_json_atomic
 from mocapkit.outputs import writes
 from mocapkit.pipelines.convert import ConvertConfig, discover, run_convert
 from mocapkit.pipelines.representation import (
-    SampleConfig, default_prior_config, encode_stage, sample_stage, train_prior_stage,
+    SampleConfig,
+    default_prior_config,
+    encode_stage,
+    sample_stage,
+    train_prior_stage,
     train_vae_stage,
 )
 from mocapkit.pipelines.runner import (
-    Stage, StageOutcome, remove_output, resumable_run, run_stages, with_path,
+    Stage,
+    StageOutcome,
+    remove_output,
+    resumable_run,
+    run_stages,
+    with_path,
 )
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import manifest_sha256
-from mocapkit import provenance as prov
 from mocapkit.train.config import (
-    PriorTrainConfig, VAETrainConfig, config_to_dict, replace_config,
+    PriorTrainConfig,
+    VAETrainConfig,
+    config_to_dict,
+    replace_config,
 )
 from mocapkit.train.run_dir import RunDir
+
 
 @dataclass
 class HumanoidConfig:

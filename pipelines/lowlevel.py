@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from mocapkit import provenance
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.envs.references import REFERENCE_FEATURES
 from mocapkit.errors import UsageError
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
 from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel
-from mocapkit import provenance
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.trainer import train
 

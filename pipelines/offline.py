@@ -31,13 +31,20 @@ from mocapkit.offline.models import BCTrainConfig, bc_config, resolve_bc_config
 from mocapkit.offline.training import check_env, fit_bc, open_offline
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import (
-    default_prior_config, encode_stage, train_prior_stage,
+    default_prior_config,
+    encode_stage,
+    train_prior_stage,
 )
 from mocapkit.pipelines.runner import (
-    Stage, StageOutcome, remove_output, resumable_run, run_stages, with_path,
+    Stage,
+    StageOutcome,
+    remove_output,
+    resumable_run,
+    run_stages,
+    with_path,
 )
-from mocapkit.shards.dataset import Dataset
 from mocapkit.runs import load_run
+from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import manifest_sha256
 from mocapkit.train.config import PriorTrainConfig, config_to_dict, replace_config
 from mocapkit.train.distributed import DistContext

@@ -25,6 +25,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from mocapkit import provenance
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.data.windows import MotionWindows, Segment
 from mocapkit.errors import InputError, ProvenanceError, UsageError
@@ -33,10 +34,9 @@ from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
 from mocapkit.plots.motion import MotionView
+from mocapkit.runs import load_run, read_run_config, run_kind
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
-from mocapkit import provenance
-from mocapkit.runs import load_run, read_run_config, run_kind
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.splits import split_frames
@@ -320,8 +320,7 @@ def sample_stage(config: SampleConfig) -> Path:
     ``round(seconds / dt)`` generated frames; its report has the plausibility figures of the
     generated frames (`kinematics.plausibility`) and ``context_frames``. Returns the path."""
     from mocapkit.clip import Clip
-    from mocapkit.kinematics import motion_arrays
-    from mocapkit.kinematics import v2020
+    from mocapkit.kinematics import motion_arrays, v2020
     from mocapkit.kinematics.motion_arrays import BodyKinematics
     from mocapkit.kinematics.plausibility import plausibility
     from mocapkit.models.continuation import continue_motion

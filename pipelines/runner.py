@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from mocapkit import provenance as prov
 from mocapkit.errors import UsageError
 from mocapkit.fileio import read_json, sha256_json, write_json_atomic
-from mocapkit import provenance as prov
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 
 STATE_NAME = "pipeline.json"

@@ -1,14 +1,36 @@
-"""Shared fixtures. Real data lives in ../shared/data (read-only); tests using it skip
-without it."""
+"""Shared fixtures. Real data lives in ../shared/data (read-only); tests using it skip without
+it, and fail instead under CI=true (CI has it)."""
 
 from __future__ import annotations
 
+import json
 import os
+import sys
 import warnings
+from importlib import metadata
 from pathlib import Path
 
-import numpy as np
-import pytest
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _prefer_the_installed_package() -> None:
+    """``python -m pytest`` puts the repository first on sys.path, where the source folder
+    mocapkit/ (without cli/ and pipelines/, which only an installed package holds as
+    mocapkit.cli / mocapkit.pipelines) would shadow a non-editable install (``pip install .``):
+    then test the installed package."""
+    try:
+        direct_url = metadata.distribution("mocapkit").read_text("direct_url.json")
+    except metadata.PackageNotFoundError:
+        return
+    if direct_url and json.loads(direct_url).get("dir_info", {}).get("editable"):
+        return  # an editable install maps mocapkit.cli / .pipelines onto the repository
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != REPO]
+
+
+_prefer_the_installed_package()
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 warnings.filterwarnings("ignore", message=".*DISPLAY environment variable.*")
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -20,7 +42,6 @@ from mocapkit.threads import configure_openmp  # noqa: E402
 
 configure_openmp()
 
-REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("MOCAPKIT_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
@@ -34,9 +55,12 @@ def free_port() -> int:
 
 
 def shared_file(*parts: str) -> Path:
-    """Path under ../shared/data, or skip the test when it is absent."""
+    """Path under ../shared/data; when it is absent the test skips, or fails under CI=true (CI
+    has the data: a missing file there is a broken set-up, not a reason to test less)."""
     path = SHARED_DATA.joinpath(*parts)
     if not path.exists():
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"CI=true but the real data is missing: {path}")
         pytest.skip(f"real data not available: {path}")
     return path
 

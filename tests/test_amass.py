@@ -11,19 +11,24 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from mocapkit.sources.synthetic import (
-    Y_UP_TO_Z_UP, smooth_random_motion, write_smplh, write_smplx, zero_pose,
-)
-from conftest import shared_file
 from mocapkit.errors import InputError, UsageError
+from mocapkit.kinematics import quaternions as quat
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.motion_arrays import motion_arrays
 from mocapkit.kinematics.resample import lerp, output_times
-from mocapkit.kinematics import quaternions as quat
 from mocapkit.retarget import smpl
 from mocapkit.retarget.amass import aligned_rest_hinges, leg_scale, retarget_amass
 from mocapkit.sources.amass import amass_clip_id, is_shape_file, load_amass
 from mocapkit.sources.base import AMASS_LICENSE
+from mocapkit.sources.synthetic import (
+    Y_UP_TO_Z_UP,
+    smooth_random_motion,
+    write_smplh,
+    write_smplx,
+    zero_pose,
+)
+
+from conftest import shared_file
 
 DT = 0.03
 BODY = {name: i for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}

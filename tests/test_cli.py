@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from mocapkit import __version__
 from mocapkit.cli.app import app
+
 from conftest import REPO
 
 runner = CliRunner()
@@ -75,6 +76,55 @@ def test_package_data_is_installed():
 
     subsets = resources.files("mocapkit").joinpath("assets/subsets")
     assert len(subsets.joinpath("cmu_locomotion_small.txt").read_text().split()) == 212
+
+
+def test_every_package_is_installed():
+    """pyproject.toml lists every package folder (a missing one breaks `pip install .` only)."""
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "packages"])
+    folders = {"mocapkit." + ".".join(p.parent.relative_to(REPO / "mocapkit").parts)
+               for p in (REPO / "mocapkit").rglob("__init__.py")}
+    folders = {f.rstrip(".") for f in folders} | {"mocapkit.cli", "mocapkit.pipelines"}
+    assert folders == listed
+
+
+@pytest.mark.slow
+def test_the_tests_run_against_a_plain_install(tmp_path):
+    """`pip install .` (not editable), then `python -m pytest` from the repository: the tests
+    collect and import the installed package (whose mocapkit.cli / .pipelines the source
+    folder does not hold)."""
+    import shutil
+    import site
+
+    copy = tmp_path / "repo"
+    shutil.copytree(REPO, copy, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "*.egg-info", "build", "__pycache__", ".ruff_cache", ".pytest_cache",
+        "runs"))
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages",
+                    str(venv)], check=True)
+    packages = next((venv / "lib").glob("python*/site-packages"))
+    (packages / "this-environment.pth").write_text("\n".join(site.getsitepackages()) + "\n")
+    python = str(venv / "bin" / "python")
+    subprocess.run([sys.executable, "-m", "pip", "--python", python, "install", "--no-deps",
+                    "--no-build-isolation", "--no-index", "-q", str(copy)], check=True,
+                   capture_output=True)
+    collected = subprocess.run([python, "-m", "pytest", "--collect-only", "-q", "-m",
+                                "slow or not slow", "-p", "no:cacheprovider"], cwd=copy,
+                               capture_output=True, text=True)
+    assert collected.returncode == 0, collected.stdout[-3000:]
+    count = int(re.search(r"(\d+) tests collected", collected.stdout).group(1))
+    assert count > 300 and "ERROR" not in collected.stdout
+    which = subprocess.run([python, "-c", "import sys; sys.path.remove(''); import mocapkit.cli, "
+                            "mocapkit.pipelines; print(mocapkit.cli.__file__)"], cwd=copy,
+                           capture_output=True, text=True, check=True)
+    assert str(packages) in which.stdout
+    ran = subprocess.run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          "tests/test_cli.py", "-k", "version or generic_names"], cwd=copy,
+                         capture_output=True, text=True)
+    assert ran.returncode == 0, ran.stdout[-3000:]
 
 
 @pytest.fixture(scope="module")

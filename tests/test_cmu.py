@@ -11,15 +11,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import shared_file
 from scipy.spatial.transform import Rotation
 
 from mocapkit.errors import InputError
-from mocapkit.kinematics import motion_arrays, v2020
-from mocapkit.kinematics import ground
+from mocapkit.kinematics import ground, motion_arrays, v2020
 from mocapkit.retarget.cmu import Y_UP_TO_Z_UP, retarget_cmu
 from mocapkit.sources import cmu
 from mocapkit.sources.base import CMU_CITATION, CMU_LICENSE
+
+from conftest import shared_file
 
 BUNDLED_AMC, BUNDLED_ASF = cmu.bundled_clip()
 UNIT_M = 0.0254 / 0.45

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
-from mocapkit.runs import load_run
 
 LEGACY = Path(__file__).parent / "data" / "legacy"
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mocapkit.sources.synthetic import smooth_random_motion, write_smplh
 from mocapkit.cli.app import app
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
 from mocapkit.sources.cmu import bundled_clip
+from mocapkit.sources.synthetic import smooth_random_motion, write_smplh
 
 runner = CliRunner()
 

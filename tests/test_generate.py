@@ -16,13 +16,18 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from mocapkit import outputs
 from mocapkit.cli.app import app
 from mocapkit.errors import InputError, UsageError
 from mocapkit.offline.envs import make_env, make_env_from_spec
-from mocapkit import outputs
 from mocapkit.offline.generate import GenerateConfig, generate
 from mocapkit.offline.maze import (
-    BUILTIN_MAZES, MazeGrid, WaypointFollower, WaypointPlanner, builtin_maze, parse_maze_text,
+    BUILTIN_MAZES,
+    MazeGrid,
+    WaypointFollower,
+    WaypointPlanner,
+    builtin_maze,
+    parse_maze_text,
     start_and_goal_cells,
 )
 from mocapkit.offline.minari_io import import_minari

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocapkit.kinematics import motion_arrays, v2020
-from mocapkit.kinematics import ground
+from mocapkit.kinematics import ground, motion_arrays, v2020
 
 DT = 0.03
 

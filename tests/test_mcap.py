@@ -23,9 +23,17 @@ from mocapkit.errors import InputError, UsageError
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.shards import foxglove
-from mocapkit.shards.mcap_shard import (CHUNK_BYTES, RAW_TOPIC, SCENE_TOPIC, TRANSFORMS_TOPIC,
-                                        mcap_clip_index, mcap_dataset_info, mcap_shard_header,
-                                        read_mcap_shard, write_mcap_shard)
+from mocapkit.shards.mcap_shard import (
+    CHUNK_BYTES,
+    RAW_TOPIC,
+    SCENE_TOPIC,
+    TRANSFORMS_TOPIC,
+    mcap_clip_index,
+    mcap_dataset_info,
+    mcap_shard_header,
+    read_mcap_shard,
+    write_mcap_shard,
+)
 from mocapkit.sources.synthetic import synthetic_clip
 
 LENGTHS = (37, 420, 1)  # 420 frames span several raw and transform chunks

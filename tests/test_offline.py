@@ -8,7 +8,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import collect_and_import
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
@@ -16,7 +15,12 @@ from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import sha256_file
 from mocapkit.offline.minari_io import collect, import_minari, kitchen_tasks_completed
 from mocapkit.offline.models import (
-    BCTrainConfig, OfflineBC, action_errors, bc_config, build_bc_model, resolve_bc_config,
+    BCTrainConfig,
+    OfflineBC,
+    action_errors,
+    bc_config,
+    build_bc_model,
+    resolve_bc_config,
 )
 from mocapkit.offline.rollout import ReenactmentLatents, numpy_policy, rollout
 from mocapkit.offline.steps import OfflineSteps
@@ -25,6 +29,8 @@ from mocapkit.shards.validate import validate
 from mocapkit.train.config import config_from_dict, config_to_dict
 from mocapkit.train.sampling import dataset_batches
 from mocapkit.train.splits import split_frames
+
+from conftest import collect_and_import
 
 ANTMAZE = "AntMaze_Medium_Diverse_GR-v4"
 KITCHEN = "FrankaKitchen-v1"
@@ -323,8 +329,8 @@ def test_bc_loss_decreases_and_validation_errors(antmaze):
 def test_the_shared_train_loop_trains_bc(antmaze, tmp_path):
     from mocapkit.train.distributed import DistContext
     from mocapkit.train.loop import train_loop
-    from mocapkit.train.trainer import prepare_run
     from mocapkit.train.run_dir import RunDir
+    from mocapkit.train.trainer import prepare_run
 
     config = resolve_bc_config(bc_config("antmaze", steps=12, batch_size=16, log_every=6,
                                          checkpoint_every=6), antmaze)

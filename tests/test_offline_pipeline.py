@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import assert_picture, invoke, one_line, read_log
-from conftest import collect_and_import
+from mocapkit import provenance
 from mocapkit.data.latents import check_encodes
 from mocapkit.models.prior import LatentPrior, PriorConfig
 from mocapkit.offline.models import OfflineBC, bc_config
@@ -22,8 +21,10 @@ from mocapkit.offline.steps import OfflineSteps
 from mocapkit.pipelines.offline import train_bc_stage as train_bc
 from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
-from mocapkit import provenance
 from mocapkit.train.run_dir import load_checkpoint
+
+from cli_helpers import assert_picture, invoke, one_line, read_log
+from conftest import collect_and_import
 
 ANTMAZE = "AntMaze_Medium_Diverse_GR-v4"
 KITCHEN = "FrankaKitchen-v1"
@@ -242,7 +243,8 @@ def test_a_prior_of_another_encoder_is_a_clear_error(bc_run, prior_run, antmaze,
     other = tmp_path / "other-bc"
     invoke("train", "bc", "--data", antmaze, "--out", other, "--steps", 2, "--seed", 1,
            "--device", "cpu")
-    result = invoke("d4rl", "eval", "--policy", other, "--prior", prior_run, "--episodes", 1, code=1)
+    result = invoke("d4rl", "eval", "--policy", other, "--prior", prior_run, "--episodes", 1,
+                    code=1)
     message = one_line(result)
     assert "different encoder checkpoint" in message and str(prior_run) in message
     assert not (other / "eval.json").exists()

@@ -9,7 +9,11 @@ import torch
 from torch import distributions as D
 
 from mocapkit.models.prior import (
-    LatentPrior, PriorConfig, TanhGaussianMixture, fit_gaussian, gaussian_baseline_nll_per_dim,
+    LatentPrior,
+    PriorConfig,
+    TanhGaussianMixture,
+    fit_gaussian,
+    gaussian_baseline_nll_per_dim,
     offline_prior_config,
 )
 

@@ -17,11 +17,12 @@ import h5py
 import numpy as np
 import pytest
 
-from cli_helpers import invoke, one_line
 from mocapkit import outputs
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
 from mocapkit.sources.cmu import bundled_clip
+
+from cli_helpers import invoke, one_line
 
 TRAIN_VAE_SMALL = ("--steps", "100000", "--batch-size", "2", "--window", "16", "--channels",
                    "8", "--res-blocks", "1", "--latent-dim", "4", "--warmup-steps", "1",

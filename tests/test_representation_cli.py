@@ -14,18 +14,19 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import assert_picture, invoke, one_line, read_log
 from mocapkit.data.latents import latent_provenance
 from mocapkit.data.windows import MotionWindows
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.models.encoding import encoder_receptive_field
+from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.run_dir import load_checkpoint
-from mocapkit.runs import load_run
+
+from cli_helpers import assert_picture, invoke, one_line, read_log
 
 
 def tiny_vae(steps: int = 6, seed: int = 0) -> list[str]:
@@ -219,8 +220,8 @@ def test_train_prior_reports_nll_and_baselines_with_provenance(prior_run, latent
 
 
 def test_prior_defaults_follow_the_encoder_kind(tmp_path):
-    from mocapkit.data.latents import latent_features
     from mocapkit.clip import Clip
+    from mocapkit.data.latents import latent_features
     from mocapkit.pipelines.representation import default_prior_config
 
     with DatasetWriter(tmp_path / "bc_latents", "latent", latent_features(8), formats=("h5",),

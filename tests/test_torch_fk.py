@@ -10,8 +10,14 @@ from scipy.spatial.transform import Rotation
 
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.torch_fk import (
-    V2020ForwardKinematics, matrix_to_quaternion, matrix_to_rotation_6d, quat_angle, quat_mul,
-    quat_rotate, quaternion_to_matrix, rotation_6d_to_matrix,
+    V2020ForwardKinematics,
+    matrix_to_quaternion,
+    matrix_to_rotation_6d,
+    quat_angle,
+    quat_mul,
+    quat_rotate,
+    quaternion_to_matrix,
+    rotation_6d_to_matrix,
 )
 
 

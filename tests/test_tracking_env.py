@@ -8,9 +8,9 @@ import pytest
 
 from mocapkit.envs import observations as obs_lib
 from mocapkit.envs.physics import PhysicsState, joint_targets_to_controls
-from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
 from mocapkit.errors import UsageError
+from mocapkit.sources.synthetic import synthetic_clip
 
 ALL_REFERENCE_OBSERVATIONS = tuple(obs_lib.REFERENCE_OBSERVATIONS)
 
@@ -132,8 +132,8 @@ def test_float32_clips_track_like_float64_clips():
     """The dataset reader gives float32 arrays: the table keeps them (half the memory) and the
     reward math runs in float64. Lifted 2 cm so no foot contact switches on float32 rounding."""
     from mocapkit.clip import Clip
-    from mocapkit.sources.synthetic import synthetic_qpos
     from mocapkit.kinematics import motion_arrays
+    from mocapkit.sources.synthetic import synthetic_qpos
 
     qpos = synthetic_qpos(60, seed=1)
     qpos[:, 2] += 0.02

@@ -3,9 +3,8 @@ exact resume, provenance, and 2-process data-parallel training with gloo."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import csv
+import dataclasses
 import json
 import os
 import re
@@ -13,31 +12,44 @@ import re
 import numpy as np
 import pytest
 import torch
-from conftest import free_port
 import torch.multiprocessing as mp
 from torch import nn
 
+from mocapkit import provenance
 from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.models.prior import PriorConfig
+from mocapkit.models.vae import VAEConfig
 from mocapkit.offline.models import BCTrainConfig
 from mocapkit.rl.vmpo import VMPOConfig
-from mocapkit.models.vae import VAEConfig
-from mocapkit import provenance
 from mocapkit.train.config import (
-    PriorTrainConfig, TrainConfig, VAETrainConfig, config_from_dict,
-    config_to_dict, replace_config,
+    PriorTrainConfig,
+    TrainConfig,
+    VAETrainConfig,
+    config_from_dict,
+    config_to_dict,
+    replace_config,
 )
-from mocapkit.train.distributed import DistContext, resolve_device, setup_distributed
-from mocapkit.train.distributed import teardown_distributed
+from mocapkit.train.distributed import (
+    DistContext,
+    resolve_device,
+    setup_distributed,
+    teardown_distributed,
+)
 from mocapkit.train.loop import learning_rate, train_loop
-from mocapkit.train.trainer import prepare_run, train
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.sampling import (
-    StepBatchSampler, batch_indices, callable_batches, dataset_batches, ordered_batch_indices,
+    StepBatchSampler,
+    batch_indices,
+    callable_batches,
+    dataset_batches,
+    ordered_batch_indices,
     step_seed,
 )
 from mocapkit.train.splits import parse_val_clips, split_frames
+from mocapkit.train.trainer import prepare_run, train
 from mocapkit.train.trainers import PriorData, VAEData, fit_prior, fit_vae, load_vae
+
+from conftest import free_port
 
 
 # -- configs ------------------------------------------------------------------------------------

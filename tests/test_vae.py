@@ -8,14 +8,26 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mocapkit.kinematics import v2020
-from mocapkit.models.losses import gaussian_kl
 from mocapkit.kinematics.vae_features import (
-    FEATURE_NAMES, FEATURE_SLICES, NUM_VAE_FEATURES, feature_statistics, vae_features_to_qpos,
-    integrate_root, start_pose, vae_features,
+    FEATURE_NAMES,
+    FEATURE_SLICES,
+    NUM_VAE_FEATURES,
+    feature_statistics,
+    integrate_root,
+    start_pose,
+    vae_features,
+    vae_features_to_qpos,
 )
+from mocapkit.models.losses import gaussian_kl
 from mocapkit.models.vae import (
-    RECON_OPTIMUM, MotionVAE, VAEConfig, bounded_quat_dist_squared, joint_angle_error_deg,
-    mpjpe_root_frame_cm, reconstruction_metrics, root_orientation_error_deg,
+    RECON_OPTIMUM,
+    MotionVAE,
+    VAEConfig,
+    bounded_quat_dist_squared,
+    joint_angle_error_deg,
+    mpjpe_root_frame_cm,
+    reconstruction_metrics,
+    root_orientation_error_deg,
 )
 
 DT = 0.03
@@ -247,7 +259,9 @@ def test_a_clip_facing_north_reconstructs_facing_east(vae):
     clip is its reconstruction of the north-facing one, turned (integrated from its start)."""
     north = smooth_clip(64, seed=3)
     east = rotate_clip(north, -np.pi / 2, shift=(5.0, 2.0))
-    norm = lambda q: vae.normalize(torch.as_tensor(vae_features(q, DT), dtype=torch.float32))
+    def norm(q):
+        return vae.normalize(torch.as_tensor(vae_features(q, DT), dtype=torch.float32))
+
     recon_north = vae.denormalize(vae.reconstruct(norm(north)[None]))[0].double().numpy()
     recon_east = vae.denormalize(vae.reconstruct(norm(east)[None]))[0].double().numpy()
     np.testing.assert_allclose(recon_east, recon_north, atol=1e-5)

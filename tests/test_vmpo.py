@@ -12,31 +12,41 @@ import os
 import numpy as np
 import pytest
 import torch
-from conftest import free_port
 import torch.multiprocessing as mp
-from cli_helpers import assert_picture, read_log
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
 from mocapkit.data.latents import latent_features, latent_provenance
-from mocapkit.errors import UsageError
 from mocapkit.envs.tracking import TrackingEnv
+from mocapkit.errors import UsageError
 from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.rl.lowlevel import (
-    LowLevelData, LowLevelTrainConfig, build_learner, fit_lowlevel, run_vmpo,
+    LowLevelData,
+    LowLevelTrainConfig,
+    build_learner,
+    fit_lowlevel,
+    run_vmpo,
 )
 from mocapkit.rl.policy import load_lowlevel
 from mocapkit.rl.rollout import RolloutCollector
 from mocapkit.rl.vmpo import (
-    Duals, VMPOConfig, advantage_weights, alpha_loss, bootstrapped_returns,
-    decoupled_gaussian_kl, temperature_loss,
+    Duals,
+    VMPOConfig,
+    advantage_weights,
+    alpha_loss,
+    bootstrapped_returns,
+    decoupled_gaussian_kl,
+    temperature_loss,
 )
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.distributed import setup_distributed, teardown_distributed
-from mocapkit.train.trainer import prepare_run, train
 from mocapkit.train.run_dir import RunDir, load_checkpoint
+from mocapkit.train.trainer import prepare_run, train
+
+from cli_helpers import assert_picture, read_log
+from conftest import free_port
 
 LATENT_DIM = 4
 

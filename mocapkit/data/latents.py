@@ -19,10 +19,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mocapkit import provenance
 from mocapkit.clip import FeatureSpec
 from mocapkit.errors import ProvenanceError
 from mocapkit.shards.dataset import Dataset
-from mocapkit import provenance
 
 
 def latent_features(latent_dim: int) -> tuple[FeatureSpec, ...]:

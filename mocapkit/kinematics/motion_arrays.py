@@ -32,7 +32,6 @@ from scipy.spatial.transform import Rotation
 from mocapkit.clip import FeatureSpec
 from mocapkit.kinematics import v2020
 
-
 _PI = float(np.pi)
 
 DM_CONTROL_ARRAYS: tuple[FeatureSpec, ...] = (

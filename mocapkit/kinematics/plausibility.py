@@ -12,8 +12,8 @@ import mujoco
 import numpy as np
 
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.motion_arrays import BodyKinematics, body_kinematics
 from mocapkit.kinematics.ground import foot_points, ground_offset
+from mocapkit.kinematics.motion_arrays import BodyKinematics, body_kinematics
 
 
 def joint_limit_report(qpos: np.ndarray, joint_range: np.ndarray) -> dict[str, float]:

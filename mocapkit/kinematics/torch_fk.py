@@ -24,7 +24,6 @@ import numpy as np
 import torch
 from torch import Tensor, addcmul, nn
 
-
 # ---------------------------------------------------------------------------------------------
 # Rotation helpers on (..., 4) wxyz quaternions / (..., 3, 3) matrices (any leading dims)
 

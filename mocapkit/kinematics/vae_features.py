@@ -39,11 +39,17 @@ import torch
 from torch import Tensor
 
 from mocapkit.kinematics import v2020
-from mocapkit.normalization import VAE_FEATURE_STD_FLOOR, floored_std
 from mocapkit.kinematics.torch_fk import (
-    matrix_to_quaternion, matrix_to_rotation_6d, quat_conj, quat_mul, quat_yaw, quat_z,
-    quaternion_to_matrix, rotation_6d_to_matrix,
+    matrix_to_quaternion,
+    matrix_to_rotation_6d,
+    quat_conj,
+    quat_mul,
+    quat_yaw,
+    quat_z,
+    quaternion_to_matrix,
+    rotation_6d_to_matrix,
 )
+from mocapkit.normalization import VAE_FEATURE_STD_FLOOR, floored_std
 
 FEATURE_SLICES: dict[str, slice] = {
     "root_velocity_heading": slice(0, 2),

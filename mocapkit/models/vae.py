@@ -33,10 +33,10 @@ import torch
 from torch import Tensor, nn
 
 from mocapkit.checks import Rule, above, at_least, check_fields
-from mocapkit.kinematics.torch_fk import V2020ForwardKinematics, quat_angle, quat_conj, quat_rotate
-from mocapkit.models.losses import gaussian_kl, masked_mean
 from mocapkit.kinematics.motion_arrays import VAE_FEATURES_SPEC
+from mocapkit.kinematics.torch_fk import V2020ForwardKinematics, quat_angle, quat_conj, quat_rotate
 from mocapkit.kinematics.vae_features import NUM_VAE_FEATURES, integrate_root
+from mocapkit.models.losses import gaussian_kl, masked_mean
 
 RECON_OPTIMUM = -0.95
 """The reconstruction loss of a perfect reconstruction: -1/2 (1 + 0.1 + 0.15 + 0.65)."""

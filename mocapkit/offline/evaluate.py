@@ -20,7 +20,11 @@ from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import write_json_atomic
 from mocapkit.offline.models import OfflineBC
 from mocapkit.offline.rollout import (
-    PriorLatents, ReenactmentLatents, RolloutResult, numpy_policy, rollout,
+    PriorLatents,
+    ReenactmentLatents,
+    RolloutResult,
+    numpy_policy,
+    rollout,
 )
 from mocapkit.offline.steps import OfflineSteps
 from mocapkit.offline.training import open_offline

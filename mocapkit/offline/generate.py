@@ -45,11 +45,23 @@ from mocapkit import __version__
 from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import sha256_bytes, sha256_file
 from mocapkit.offline.env_pool import (
-    ACHIEVED_GOAL, ACTION_SIZE, DESIRED_GOAL, FRAME_WIDTH, OBSERVATION, REWARD, SUCCESS,
-    TERMINATED, TRUNCATED, AntMazePool,
+    ACHIEVED_GOAL,
+    ACTION_SIZE,
+    DESIRED_GOAL,
+    FRAME_WIDTH,
+    OBSERVATION,
+    REWARD,
+    SUCCESS,
+    TERMINATED,
+    TRUNCATED,
+    AntMazePool,
 )
 from mocapkit.offline.maze import (
-    WAYPOINT_JITTER, WAYPOINT_THRESHOLD, AntMaze, WaypointFollower, WaypointPlanner,
+    WAYPOINT_JITTER,
+    WAYPOINT_THRESHOLD,
+    AntMaze,
+    WaypointFollower,
+    WaypointPlanner,
     resolve_maze,
 )
 from mocapkit.offline.minari_io import _requirements, check_dataset_id, minari_root

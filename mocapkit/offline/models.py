@@ -4,11 +4,12 @@ The encoder q(z | s_{t+1..t+5}) maps the next F = 5 observations (the ``observat
 only, normalized with the dataset statistics, flattened) and their mask (which of them are real:
 past an episode's end its last observation is repeated) to a diagonal Gaussian latent (8-d
 AntMaze, 10-d Kitchen) through a 2 x 256 MLP. Runs made before the mask was an input
-(``future_mask`` false in their config) load and encode as they did. The policy pi(s, tanh z) is a 4 x 256 ReLU MLP
-over the current observation (Kitchen: the current and last 3, stacked) and the squashed latent,
-with D2RL skip connections (every hidden layer after the first also sees the input); it outputs
-the action. As for the motion VAE, latents live in tanh space: ``encode`` returns the pre-tanh
-posterior, the policy (and the prior, and ``mocapkit encode``'s ``latent``) sees tanh(z).
+(``future_mask`` false in their config) load and encode as they did. The policy pi(s, tanh z)
+is a 4 x 256 ReLU MLP over the current observation (Kitchen: the current and last 3, stacked)
+and the squashed latent, with D2RL skip connections (every hidden layer after the first also
+sees the input); it outputs the action. As for the motion VAE, latents live in tanh space:
+``encode`` returns the pre-tanh posterior, the policy (and the prior, and ``mocapkit encode``'s
+``latent``) sees tanh(z).
 
 Loss per batch (documented choice; the paper gives no more detail): ``loss = bc + kl_weight *
 kl`` with ``bc`` = mean over the batch of ||pi(s, tanh z) - a||^2 (summed over action
@@ -32,9 +33,9 @@ from torch import Tensor, nn
 
 from mocapkit.checks import at_least, check_fields, one_of
 from mocapkit.errors import UsageError
-from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.models.losses import gaussian_kl
 from mocapkit.models.mlp import D2RLMLP
+from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.offline.steps import ACTION_FEATURE, OBSERVATION_FEATURE
 from mocapkit.shards.dataset import Dataset
 from mocapkit.train.config import TrainConfig, replace_config

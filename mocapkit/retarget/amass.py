@@ -48,9 +48,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from mocapkit.kinematics import quaternions as quat
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.resample import check_dt, lerp, output_times
-from mocapkit.kinematics import quaternions as quat
 from mocapkit.retarget import smpl
 from mocapkit.sources.amass import AmassMotion
 from mocapkit.sources.base import Retargeted, SourceMotion

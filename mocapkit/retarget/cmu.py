@@ -26,9 +26,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mocapkit.errors import InputError
+from mocapkit.kinematics import quaternions as quat
 from mocapkit.kinematics import v2020
 from mocapkit.kinematics.resample import check_dt, resample_qpos
-from mocapkit.kinematics import quaternions as quat
 from mocapkit.sources.base import Retargeted, SourceMotion
 from mocapkit.sources.cmu import ROTATION_DOFS, AmcMotion, AsfSkeleton
 

@@ -24,12 +24,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from mocapkit.checks import above, at_least, check_fields, optional
 from mocapkit.clip import Clip
 from mocapkit.envs.rewards import REWARD_TERMS
 from mocapkit.envs.tracking import (
-    TrackingEnv, TrackingEnvConfig, observation_sizes, value_observation_names,
+    TrackingEnv,
+    TrackingEnvConfig,
+    observation_sizes,
+    value_observation_names,
 )
-from mocapkit.checks import above, at_least, check_fields, optional
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 from mocapkit.rl.networks import ComicPolicy, LatentPolicy, ObservationLayout, ValueNetwork
@@ -86,7 +89,8 @@ class LowLevelTrainConfig(TrainConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.policy not in POLICIES:
-            raise UsageError(f"--policy-kind must be one of {', '.join(POLICIES)}, not {self.policy!r}")
+            raise UsageError(f"--policy-kind must be one of {', '.join(POLICIES)}, not "
+                             f"{self.policy!r}")
         check_fields(self, hidden=at_least(1), layers=at_least(1),
                      latent_dim=optional(at_least(1)), latent_offset=at_least(0),
                      termination_threshold=above(0.0), time_limit=optional(above(0.0)),

@@ -24,7 +24,11 @@ from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.fileio import sha256_file
 from mocapkit.interrupts import raise_if_pending
 from mocapkit.outputs import (
-    discard_staging, install_staged_dir, make_staging_dir, output_lock, pause_for_tests,
+    discard_staging,
+    install_staged_dir,
+    make_staging_dir,
+    output_lock,
+    pause_for_tests,
 )
 from mocapkit.shards.hdf5_shard import open_h5_for_writing, write_h5_shard
 from mocapkit.shards.manifest import KINDS, MANIFEST_NAME, ClipEntry, Manifest, ShardEntry

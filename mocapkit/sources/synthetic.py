@@ -21,8 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mocapkit.clip import Clip
-from mocapkit.kinematics import motion_arrays, v2020
-from mocapkit.kinematics import ground
+from mocapkit.kinematics import ground, motion_arrays, v2020
 
 
 def synthetic_qpos(num_frames: int, dt: float = v2020.CONTROL_TIMESTEP, seed: int = 0,

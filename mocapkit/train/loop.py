@@ -35,7 +35,12 @@ from mocapkit.threads import ThreadChoice, ThreadGovernor
 from mocapkit.train.config import TrainConfig, config_to_dict
 from mocapkit.train.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier
 from mocapkit.train.run_dir import (
-    CsvLog, RunDir, load_checkpoint, rng_state, set_rng_state, tensorboard_writer,
+    CsvLog,
+    RunDir,
+    load_checkpoint,
+    rng_state,
+    set_rng_state,
+    tensorboard_writer,
 )
 from mocapkit.train.sampling import BatchSource, step_seed, to_device
 
