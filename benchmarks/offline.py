@@ -5,8 +5,9 @@ Minari) under a temporary ``MINARI_DATASETS_PATH``, then measures, best of ``--r
 
   import           `mocapkit.offline.minari_io.import_minari` (read through Minari, write HDF5
                    shards + manifest statistics), steps/s
-  minari iterate   the baseline: Minari's own ``iterate_episodes`` over the same dataset, every
-                   array touched, steps/s
+  read ceiling     Minari's own ``iterate_episodes`` over the same dataset, every array
+                   touched, steps/s: it only reads, while import also writes shards and computes
+                   statistics, so import / ceiling says how much of the reading rate is left
   bc               training steps/s of `mocapkit train bc` (AntMaze config, batch 256, the
                    shared loop) on the imported data, CPU (``--threads`` intra-op threads;
                    default torch's), and on CUDA when present (``bc_cuda_steps_per_s``)
@@ -109,13 +110,13 @@ def main() -> None:
     print(f"{'measurement':40s} {'steps/s':>12s}")
     rows = [("collect (real env + Minari write)", "collect_steps_per_s"),
             ("import (Minari -> offline HDF5)", "import_steps_per_s"),
-            ("Minari iterate_episodes (baseline)", "minari_iterate_steps_per_s"),
+            ("read ceiling (Minari iterate_episodes)", "minari_iterate_steps_per_s"),
             (f"BC training, CPU ({figures['bc_threads']} threads)", "bc_steps_per_s"),
             ("BC training, CUDA", "bc_cuda_steps_per_s")]
     for label, key in rows:
         if key in figures:
             print(f"{label:40s} {figures[key]:12,.0f}")
-    print(f"import / Minari iterate: {figures['import_ratio']:.2f}x")
+    print(f"import / read ceiling: {figures['import_ratio']:.2f}x")
 
 
 if __name__ == "__main__":

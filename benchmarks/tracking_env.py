@@ -7,10 +7,16 @@ figure is the best window (the least disturbed by other processes on a shared ma
   raw bound    plain `mujoco.mj_step` (6 substeps per control step) on one MjData; an episode
                ends after the lengths our environment's episodes had (in order, cycled) and
                restarts by setting a random reference state (qpos, qvel, mj_forward)
-  dm_control   `MultiClipMocapTracking(reward_type='comic')` in a composer Environment
-               (its resets recompile the MJCF)
-  ours         `mocapkit.envs.tracking.TrackingEnv` with N humanoids (default settings, plus
-               a row with acceleration sensors read from the last substep)
+  dm_control   `MultiClipMocapTracking(reward_type='comic')` in a composer Environment (its
+               resets recompile the MJCF), computing its 8 reference observables x 5 future
+               steps; a second row counts only the time of the steps between resets
+  ours         `mocapkit.envs.tracking.TrackingEnv` with N humanoids: the default settings
+               (one reference observable: the latent the policy reads), the oracle
+               configuration (every dm_control reference observable, as dm_control computes
+               them), and acceleration sensors read from the last substep
+
+Ratios compare like with like: ours with every reference observable against dm_control, and
+against dm_control's steps alone (without its resets, which dominate it under random actions).
 
 Clips are synthetic (`mocapkit.sources.synthetic`) unless ``--h5`` names a dm_control cmu_2020
 layout file. Usage: ``python benchmarks/tracking_env.py [--seconds 9] [--envs 16] [--json]``.
@@ -30,6 +36,7 @@ import numpy as np
 
 from mocapkit.clip import Clip
 from mocapkit.envs.dm_control_tracking import dm_control_tracking_env
+from mocapkit.envs.observations import REFERENCE_OBSERVATIONS
 from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
 from mocapkit.shards.dm_control_h5 import read_clip_group, write_clips_file
 from mocapkit.sources.synthetic import synthetic_clip
@@ -104,7 +111,8 @@ class RawRunner:
 
 
 class DmControlRunner:
-    """dm_control's MultiClipMocapTracking (comic reward) in a composer Environment."""
+    """dm_control's MultiClipMocapTracking (comic reward) in a composer Environment; also
+    keeps the time spent in steps alone (``step_seconds``), without the resets."""
 
     def __init__(self, clips: list[Clip], seed: int, workdir: Path):
         path = workdir / "clips.h5"
@@ -113,16 +121,21 @@ class DmControlRunner:
                                            strip_singleton_obs_buffer_dim=True)
         self.rng = np.random.default_rng(seed)
         self.env.reset()
+        self.steps = 0
+        self.step_seconds = 0.0
 
     def run(self, seconds: float) -> tuple[int, int]:
         steps = ended = 0
         start = time.perf_counter()
         while time.perf_counter() - start < seconds:
+            tick = time.perf_counter()
             timestep = self.env.step(self.rng.uniform(-1.0, 1.0, 56))
+            self.step_seconds += time.perf_counter() - tick
             steps += 1
             if timestep.last():
                 ended += 1
                 self.env.reset()
+        self.steps += steps
         return steps, ended
 
 
@@ -154,25 +167,34 @@ def main() -> None:
 
     clips = load_clips(args.h5, args.clips)
     ours_runner = OursRunner(clips, args.envs, args.seed, TrackingEnvConfig())
+    oracle = TrackingEnvConfig(reference_observations=tuple(REFERENCE_OBSERVATIONS))
     with tempfile.TemporaryDirectory() as workdir:
+        dm_runner = DmControlRunner(clips, args.seed, Path(workdir))
         runners = {
             "ours": ours_runner,
+            "ours_all_references": OursRunner(clips, args.envs, args.seed, oracle),
             "ours_last_substep": OursRunner(clips, args.envs, args.seed,
                                             TrackingEnvConfig(exact_acceleration_sensors=False)),
             "raw": RawRunner(clips, ours_runner.episode_lengths, args.seed),
-            "dm": DmControlRunner(clips, args.seed, Path(workdir)),
+            "dm": dm_runner,
         }
         results = measure(runners, args.seconds, args.rounds)
     ours, raw, dm = results["ours"], results["raw"], results["dm"]
-    ours_last_substep = results["ours_last_substep"]
+    ours_all, ours_last_substep = results["ours_all_references"], results["ours_last_substep"]
+    dm_steps = {"sps": dm_runner.steps / dm_runner.step_seconds, "episodes": dm["episodes"]}
 
     lengths = ours_runner.episode_lengths
     result = {
         "raw_bound_sps": round(raw["sps"], 1),
         "dm_control_sps": round(dm["sps"], 1),
+        "dm_control_without_resets_sps": round(dm_steps["sps"], 1),
         "ours_sps": round(ours["sps"], 1),
+        "ours_all_references_sps": round(ours_all["sps"], 1),
         "ours_last_substep_accel_sps": round(ours_last_substep["sps"], 1),
         "ours_vs_dm_control": round(ours["sps"] / dm["sps"], 2),
+        "ours_all_references_vs_dm_control": round(ours_all["sps"] / dm["sps"], 2),
+        "ours_all_references_vs_dm_control_without_resets": round(
+            ours_all["sps"] / dm_steps["sps"], 2),
         "ours_vs_raw_bound": round(ours["sps"] / raw["sps"], 3),
         "num_envs": args.envs,
         "num_clips": len(clips),
@@ -186,15 +208,20 @@ def main() -> None:
         return
     print(f"{len(clips)} clips ({result['clips']}), random actions, "
           f"mean episode length {result['mean_episode_length']} control steps")
-    print(f"{'measurement':<44}{'control steps/s':>16}{'episodes':>10}")
+    print(f"{'measurement':<52}{'control steps/s':>16}{'episodes':>10}")
     rows = [("raw bound (mj_step x6, reference resets)", raw),
             ("dm_control MultiClipMocapTracking", dm),
-            (f"ours, {args.envs} envs", ours),
+            ("dm_control, steps between resets only", dm_steps),
+            (f"ours, {args.envs} envs (latent observation)", ours),
+            (f"ours, {args.envs} envs, all reference observables", ours_all),
             (f"ours, {args.envs} envs, accel. from last substep", ours_last_substep)]
     for name, row in rows:
-        print(f"{name:<44}{row['sps']:>16.1f}{row['episodes']:>10d}")
+        print(f"{name:<52}{row['sps']:>16.1f}{row['episodes']:>10d}")
     print(f"ours / dm_control = {result['ours_vs_dm_control']:.1f}x (target >= 10x); "
           f"ours / raw bound = {result['ours_vs_raw_bound']:.0%} (target >= 70%)")
+    print(f"like for like: ours with all reference observables / dm_control = "
+          f"{result['ours_all_references_vs_dm_control']:.1f}x, / dm_control's steps alone = "
+          f"{result['ours_all_references_vs_dm_control_without_resets']:.1f}x")
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_laten
 from mocapkit.data.windows import MotionWindows, Segment
 from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import is_occupied
+from mocapkit.kinematics.vae_features import feature_statistics
 from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
@@ -109,8 +110,9 @@ def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainCo
     """Train the motion VAE on the train segments of ``data`` (``config.val_clips`` split).
 
     Windows of ``config.window`` frames (every frame an anchor, padded and masked at segment
-    ends) normalized with the manifest statistics; metrics on whole train / validation
-    segments. ``data`` may be None with ``resume`` (``config.data`` is used). Returns the
+    ends) normalized with the statistics of the training segments (``normalization``
+    ``train-split``; ``dataset``: the manifest's, as runs before it); metrics on whole train /
+    validation segments. ``data`` may be None with ``resume`` (``config.data`` is used). Returns the
     metrics of RUN/metrics.json (rank 0; {} on other ranks). The process group of a torchrun
     launch is joined, not torn down.
     """
@@ -122,7 +124,12 @@ def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainCo
                          "with this mocapkit)")
     config = dataclasses.replace(config, data=str(data_path))
     train_segments, val_segments = split_segments(dataset, config.val_clips)
-    windows = MotionWindows(dataset, [VAE_FEATURES_KEY], config.window, segments=train_segments)
+    statistics = {}
+    if config.normalization == "train-split":  # validation frames stay unseen
+        statistics[VAE_FEATURES_KEY] = feature_statistics(np.concatenate(
+            segment_arrays(dataset, train_segments, VAE_FEATURES_KEY)))
+    windows = MotionWindows(dataset, [VAE_FEATURES_KEY], config.window, segments=train_segments,
+                            statistics=statistics)
     mean, std = windows.mean[VAE_FEATURES_KEY], windows.std[VAE_FEATURES_KEY]
 
     def normalized(segments: Sequence[Segment]) -> list[torch.Tensor]:

@@ -208,6 +208,34 @@ def test_d4rl_eval_rolls_out_both_latent_sources_in_antmaze(bc_run, prior_run):
     assert json.loads((bc_run / "eval.json").read_text())["sources"] == report["sources"]
 
 
+def test_reenactment_starts_where_the_demonstration_started(antmaze):
+    """The AntMaze re-enactment puts the ant in the dataset episode's stored state with its
+    goal: replaying that episode's actions from there reproduces its observations."""
+    from mocapkit.offline.envs import make_env
+    from mocapkit.offline.evaluate import env_spec_of
+    from mocapkit.offline.rollout import AntMazeStarts
+
+    dataset = Dataset.open(antmaze)
+    steps = OfflineSteps(dataset, history=1, future=5)
+    starts = AntMazeStarts(steps, clips=[1])
+    env_id, kwargs = env_spec_of(dataset)
+    env = make_env(env_id, **kwargs)
+    try:
+        env.reset(seed=123)  # somewhere else, toward another goal
+        observation = starts(env, 0)
+        episode = dataset.read_clip(dataset.clip_ids[1])
+        np.testing.assert_allclose(observation["observation"], episode.arrays["observation"][0],
+                                   atol=1e-12)
+        np.testing.assert_allclose(observation["desired_goal"],
+                                   episode.arrays["desired_goal"][0], atol=1e-12)
+        for t in range(10):
+            observation, *_ = env.step(episode.arrays["actions"][t])
+            np.testing.assert_allclose(observation["observation"],
+                                       episode.arrays["observation"][t + 1], atol=1e-8)
+    finally:
+        env.close()
+
+
 def test_d4rl_eval_in_the_real_kitchen(kitchen, tmp_path, monkeypatch):
     run = tmp_path / "bc"
     invoke("train", "bc", "--data", kitchen, "--out", run, "--steps", 2, "--batch-size", 8,
@@ -215,9 +243,9 @@ def test_d4rl_eval_in_the_real_kitchen(kitchen, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     invoke("d4rl", "eval", "--policy", "bc", "--episodes", 1, "-T", 6)  # a relative RUN
     report = json.loads((run / "eval.json").read_text())
-    source = report["sources"]["reenactment"]
+    source = report["sources"]["replayed_latents"]  # Kitchen data records no states
     assert report["policy_run"] == str(run.resolve()) and report["prior_run"] is None
-    assert report["env_id"] == KITCHEN and set(report["sources"]) == {"reenactment"}
+    assert report["env_id"] == KITCHEN and set(report["sources"]) == {"replayed_latents"}
     assert source["completed_subtasks_mean"] == 0.0 and "success_rate" not in source
     assert source["per_episode"][0]["steps"] == 6
 

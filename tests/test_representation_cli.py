@@ -25,6 +25,7 @@ from mocapkit.shards.validate import validate
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.run_dir import load_checkpoint
+from mocapkit.train.splits import split_frames
 
 from cli_helpers import assert_picture, invoke, one_line, read_log
 
@@ -95,11 +96,19 @@ def test_train_vae_writes_config_checkpoints_metrics_and_log(vae_run, data):
         assert np.isfinite(metrics[key]) and metrics[key] > 0, key
     assert [int(r["step"]) for r in read_log(vae_run)] == list(range(1, 7))
     assert_picture(vae_run / "curves.png")  # train and validation curves against steps
-    # the VAE normalizes with the dataset's manifest statistics
-    mean, std = Dataset.open(data).stats("vae_features").normalization()
+    # the VAE normalizes with the statistics of its training frames only (validation unseen)
+    assert config["normalization"] == "train-split"
+    dataset = Dataset.open(data)
+    split = split_frames([(e.id, e.frames) for e in dataset.clips], config["val_clips"])
+    train_rows = np.concatenate([dataset.read_clip(c, ["vae_features"]).arrays["vae_features"][
+        a:b] for c, ranges in split.train.items() for a, b in ranges])
     model = load_run(vae_run).model
-    np.testing.assert_allclose(model.feature_mean.numpy(), mean, rtol=1e-6)
-    np.testing.assert_allclose(model.feature_std.numpy(), std, rtol=1e-6)
+    np.testing.assert_allclose(model.feature_mean.numpy(), train_rows.mean(0), rtol=1e-5,
+                               atol=1e-6)
+    np.testing.assert_allclose(model.feature_std.numpy(),
+                               np.maximum(train_rows.std(0), 1e-3), rtol=1e-5, atol=1e-6)
+    everything, _ = dataset.stats("vae_features").normalization()
+    assert not np.allclose(model.feature_mean.numpy(), everything, rtol=1e-4)
 
 
 def test_existing_out_without_resume_is_exit_2(vae_run, data):
@@ -168,7 +177,9 @@ def test_interior_frames_equal_windowed_encoding(latents, vae_run, data):
     vae = load_run(vae_run).model
     reach = encoder_receptive_field(vae.config)
     assert reach == 4  # 1 conv + 1 residual block (2 convs) + 1 conv, kernel 3
-    windows = MotionWindows(data, ["vae_features"], window=16, stride=5, pad=False)
+    windows = MotionWindows(data, ["vae_features"], window=16, stride=5, pad=False,
+                            statistics={"vae_features": (vae.feature_mean.numpy(),
+                                                         vae.feature_std.numpy())})
     batch = windows.batch(np.arange(len(windows)))
     with torch.no_grad():
         mean, std = vae.encode(batch["vae_features"], batch["mask"])

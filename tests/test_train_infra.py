@@ -292,24 +292,32 @@ def test_provenance_record_and_check(tmp_path):
                          "dataset D")
 
 
-def test_train_prior_reports_nll_and_baselines(tmp_path):
-    t = torch.arange(200) * 0.1
+def test_train_prior_reports_nll_and_baselines_on_held_out_windows(tmp_path):
+    """Trained on the first 160 frames of four sines, validated on frames 160-239, which it
+    never saw: the prior predicts the continuation better than a fitted Gaussian, and that
+    better than a standard normal."""
+    t = torch.arange(240) * 0.1
     means = torch.stack([torch.sin(t * (i + 1) * 0.3) for i in range(4)], 1)
 
     class Windows(torch.utils.data.Dataset):
+        def __init__(self, first: int, last: int, stride: int = 1):
+            self.starts = list(range(first, last - 9 + 1, stride))
+
         def __len__(self):
-            return 200 - 9
+            return len(self.starts)
 
         def __getitem__(self, i):
-            return {"mean": means[i:i + 9], "std": torch.full((9, 4), 0.05),
+            start = self.starts[i]
+            return {"mean": means[start:start + 9], "std": torch.full((9, 4), 0.05),
                     "mask": torch.ones(9, dtype=torch.bool)}
 
-    config = PriorTrainConfig(steps=60, batch_size=8, log_every=20, device="cpu",
+    config = PriorTrainConfig(steps=150, batch_size=8, log_every=50, device="cpu",
                               model=PriorConfig(latent_dim=4, d_model=32, num_layers=1,
                                                 num_components=2, seq_len=8))
-    metrics = train(fit_prior, config, PriorData(Windows(), means, Windows()),
+    held_out = Windows(160, 240, stride=8)
+    metrics = train(fit_prior, config, PriorData(Windows(0, 160), means[:160], held_out),
                     tmp_path / "prior")
-    assert metrics["val_frames"] == (200 - 9) * 8
+    assert metrics["val_frames"] == len(held_out) * 8 == 72
     assert metrics["val_nll_per_dim"] < metrics["baseline_fitted_gaussian_nll_per_dim"]
     assert metrics["baseline_fitted_gaussian_nll_per_dim"] < metrics[
         "baseline_standard_normal_nll_per_dim"]

@@ -325,3 +325,55 @@ def test_reconstruction_metrics_on_whole_clips(vae, clip_features):
     metrics = reconstruction_metrics(vae, [clip_features[0][0], clip_features[0][1, :30]])
     assert set(metrics) == {"mpjpe_cm", "root_orientation_error_deg", "joint_angle_error_deg"}
     assert all(np.isfinite(v) and v > 0 for v in metrics.values())  # untrained: not perfect
+
+
+def test_reconstruction_terms_are_the_papers_loss_on_dm_control_features():
+    """Every term of the C.1 loss computed by hand from dm_control's own `get_features` and
+    `bounded_quat_dist` on a real pose pair (two frames 0.12 s apart of the bundled CMU clip)
+    equals `MotionVAE.reconstruction_terms`: pins -10, -40, -2, the weights 0.1 / 0.15 / 0.65,
+    the 0.6 and the -1/2."""
+    from dm_control import mjcf
+    from dm_control.locomotion.tasks.reference_pose import utils
+    from dm_control.locomotion.tasks.reference_pose.rewards import bounded_quat_dist
+
+    from mocapkit.retarget.cmu import retarget_cmu
+    from mocapkit.sources.cmu import bundled_clip, load_cmu
+
+    amc, _ = bundled_clip()
+    qpos = retarget_cmu(load_cmu(amc), 0.03).qpos
+    arena, walker = v2020.build_dm_control_scene()
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    features = []
+    for frame in (100, 104):
+        utils.set_walker(physics, walker, qpos[frame], np.zeros(62))
+        physics.forward()
+        features.append({k: np.ravel(v).astype(np.float64)
+                         for k, v in utils.get_features(physics, walker).items()})
+    reference, other = features
+
+    def delta(name):
+        return other[name] - reference[name]
+
+    d_jpos = np.abs(delta("body_positions")).mean()
+    d_jrot = np.abs(delta("joints")).mean()
+    r_root = np.exp(-10.0 * np.sum(delta("position") ** 2))
+    r_app = np.exp(-40.0 * np.sum(delta("appendages") ** 2))
+    quat_distance = bounded_quat_dist(other["body_quaternions"].reshape(31, 4),
+                                      reference["body_quaternions"].reshape(31, 4))
+    r_bq = np.exp(-2.0 * np.sum(quat_distance ** 2))
+    recon = -0.5 * (1.0 - (d_jpos + d_jrot) / 0.6 + 0.1 * r_root + 0.15 * r_app + 0.65 * r_bq)
+    assert 0.01 < r_app < 0.99 and 0.01 < r_bq < 0.99  # a pair where every term matters
+
+    def pose(f):
+        return {"root_pos": torch.tensor(f["position"]).view(1, 1, 3),
+                "joints": torch.tensor(f["joints"]).view(1, 1, 56),
+                "body_pos": torch.tensor(f["body_positions"]).view(1, 1, 31, 3),
+                "body_quat": torch.tensor(f["body_quaternions"]).view(1, 1, 31, 4),
+                "appendages": torch.tensor(f["appendages"]).view(1, 1, 5, 3)}
+
+    terms = MotionVAE(VAEConfig()).reconstruction_terms(pose(reference), pose(other))
+    expected = {"d_jpos": d_jpos, "d_jrot": d_jrot, "r_root": r_root, "r_app": r_app,
+                "r_bq": r_bq, "recon": recon}
+    for name, value in expected.items():
+        np.testing.assert_allclose(terms[name].item(), value, rtol=1e-12, atol=1e-14,
+                                   err_msg=name)

@@ -44,14 +44,16 @@ class Segment:
 class MotionWindows(torch.utils.data.Dataset):
     """Windows of ``window`` frames every ``stride`` frames over ``segments`` of a dataset.
 
-    Items are dicts: one float32 tensor (window, D) per feature (normalized with the manifest
-    statistics when ``normalize``), ``mask`` (window,) bool, ``segment`` and ``start`` ints.
+    Items are dicts: one float32 tensor (window, D) per feature (normalized when ``normalize``:
+    with ``statistics[name]`` = (mean, std) where given, e.g. of a training split, else the
+    manifest's statistics), ``mask`` (window,) bool, ``segment`` and ``start`` ints.
     `batch` returns the same, stacked, for a list of indices (one vectorised gather).
     """
 
     def __init__(self, path: str | Path | Dataset, features: Sequence[str], window: int,
                  stride: int = 1, pad: bool = True, segments: Sequence[Segment] | None = None,
                  normalize: bool = True, in_memory: bool | None = None,
+                 statistics: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
                  max_memory_bytes: int = DEFAULT_MAX_MEMORY_BYTES, format: str | None = None):
         self.dataset = path if isinstance(path, Dataset) else Dataset.open(path)
         self.features = list(features)
@@ -71,7 +73,7 @@ class MotionWindows(torch.utils.data.Dataset):
         self._seg_start = np.array([seg.start for seg in self.segments], np.int64)
         self._seg_end = np.array([seg.end for seg in self.segments], np.int64)
         self._shard_of_segment = np.array([self._shard_key(s.clip_id) for s in self.segments])
-        self.mean, self.std = self._normalization(normalize)
+        self.mean, self.std = self._normalization(normalize, statistics or {})
         needed = sum(seg.frames for seg in self.segments) * \
             sum(4 * spec.size for spec in self.specs)
         self.in_memory = needed <= max_memory_bytes if in_memory is None else bool(in_memory)
@@ -92,10 +94,13 @@ class MotionWindows(torch.utils.data.Dataset):
     def _shard_key(self, clip_id: str) -> str:
         return self.dataset.manifest.clip(clip_id).shard_for(self.format)[1]
 
-    def _normalization(self, normalize: bool) -> tuple[dict, dict]:
+    def _normalization(self, normalize: bool, statistics: dict) -> tuple[dict, dict]:
         mean, std = {}, {}
         for spec in self.specs:
-            if normalize and spec.name in self.dataset.manifest.statistics:
+            if normalize and spec.name in statistics:
+                mean[spec.name], std[spec.name] = (np.asarray(v, np.float32)
+                                                   for v in statistics[spec.name])
+            elif normalize and spec.name in self.dataset.manifest.statistics:
                 mean[spec.name], std[spec.name] = self.dataset.stats(spec.name).normalization()
             else:
                 mean[spec.name] = np.zeros(spec.size, np.float32)

@@ -1,13 +1,16 @@
 """`evaluate`: what ``mocapkit d4rl eval`` does — a trained encoder + BC policy rolled out in the
 real environment, per latent source, scored and written to ``RUN/eval.json``.
 
-Latent sources: ``reenactment`` (rollout episode i replays the encoder's latents of dataset
-episode i mod N, step by step) and, with a prior run, ``prior`` (latents sampled
+Latent sources: ``reenactment`` (AntMaze: rollout episode i starts in dataset episode i mod N's
+own start state — the ant's stored qpos and qvel, its goal — and replays the encoder's latents
+of that episode, step by step) and, with a prior run, ``prior`` (latents sampled
 autoregressively from the prior over the policy's own latent history, each episode starting
-from the first re-enactment latent of the same dataset episode). Both sources run the same
-episodes: episode i resets with seed ``seed + i``. The environment is rebuilt from the
-dataset's Minari env spec (its ``eval_env_spec`` when it has one), so the maze, reward type,
-tasks and time limit are the data's.
+from the same state and the first latent of the same dataset episode). Where a dataset records
+no states (Kitchen's infos hold none) the first source is ``replayed_latents``: the latents
+replayed from an ordinary reset. Every source runs the same episodes: episode i resets with seed
+``seed + i``. The environment is rebuilt from the dataset's Minari env spec (its
+``eval_env_spec`` when it has one), so the maze, reward type, tasks and time limit are the
+data's.
 """
 
 from __future__ import annotations
@@ -18,8 +21,11 @@ from typing import Any, Callable
 from mocapkit import provenance as prov
 from mocapkit.errors import InputError, ProvenanceError, UsageError
 from mocapkit.fileio import write_json_atomic
+from mocapkit.offline.envs import env_family
 from mocapkit.offline.models import OfflineBC
 from mocapkit.offline.rollout import (
+    STATE_INFOS,
+    AntMazeStarts,
     PriorLatents,
     ReenactmentLatents,
     RolloutResult,
@@ -32,7 +38,7 @@ from mocapkit.shards.dataset import Dataset
 from mocapkit.train.trainer import TrainedRun
 
 EVAL_NAME = "eval.json"
-SOURCES = ("reenactment", "prior")
+SOURCES = ("reenactment", "replayed_latents", "prior")
 
 
 def env_spec_of(dataset: Dataset) -> tuple[str, dict[str, Any]]:
@@ -102,7 +108,10 @@ def evaluate(policy: TrainedRun, prior: TrainedRun | None = None, episodes: int 
         raise InputError(dataset.root, "no steps to re-enact")
     clips = [i for i, count in enumerate(steps.steps_per_clip) if count > 0]
     reenact = ReenactmentLatents(policy.model, steps, clips=clips, device=device)
-    sources: dict[str, Any] = {"reenactment": reenact}
+    recorded = {spec.name for spec in dataset.features}
+    start = (AntMazeStarts(steps, clips) if env_family(env_id) == "antmaze"
+             and set(STATE_INFOS) <= recorded else None)
+    sources: dict[str, Any] = {"reenactment" if start else "replayed_latents": reenact}
     if prior is not None:
         sources["prior"] = PriorLatents(prior.model, [reenact.latents[c][0] for c in clips],
                                         seed=seed, temperature=temperature, device=device)
@@ -113,7 +122,7 @@ def evaluate(policy: TrainedRun, prior: TrainedRun | None = None, episodes: int 
             progress(name)
         results[name] = rollout(env_id, policy_fn, latents, episodes, seed=seed,
                                 history=config.history, max_steps=max_steps,
-                                env_kwargs=env_kwargs)
+                                env_kwargs=env_kwargs, start=start)
     report = {
         "policy_run": str(policy.run), "prior_run": None if prior is None else str(prior.run),
         "policy_checkpoint_sha256": policy.checkpoint_sha256,

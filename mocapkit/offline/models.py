@@ -38,7 +38,7 @@ from mocapkit.models.mlp import D2RLMLP
 from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.offline.steps import ACTION_FEATURE, OBSERVATION_FEATURE
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train.config import TrainConfig, replace_config
+from mocapkit.train.config import NORMALIZATIONS, TrainConfig, replace_config
 
 _LOG_STD_RANGE = (-10.0, 2.0)
 BC_ENVS = ("antmaze", "kitchen")
@@ -80,14 +80,16 @@ class BCTrainConfig(TrainConfig):
     batch_size: int = 256
     lr: float = 3e-4
     warmup_steps: int = 0
+    normalization: str = "train-split"  # observation statistics of: train-split | dataset
     data: str | None = None  # the offline dataset trained on (absolute path; set by `train_bc`)
     model: BCModelConfig = field(default_factory=BCModelConfig)
 
     kind: typing.ClassVar[str] = "bc"
+    LEGACY_DEFAULTS: typing.ClassVar[dict[str, Any]] = {"normalization": "dataset"}
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_fields(self, env=one_of(*BC_ENVS))
+        check_fields(self, env=one_of(*BC_ENVS), normalization=one_of(*NORMALIZATIONS))
 
 
 @dataclass
@@ -196,15 +198,21 @@ class OfflineBC(nn.Module):
                 "action_error": error.detach().norm(dim=-1).mean()}
 
 
-def build_bc_model(config: BCTrainConfig, dataset: Dataset) -> OfflineBC:
-    """An `OfflineBC` for ``dataset`` (dims resolved from it), normalized with its
-    ``observation`` statistics, initialised from ``config.seed`` (global RNG untouched)."""
+def build_bc_model(config: BCTrainConfig, dataset: Dataset, train_steps=None) -> OfflineBC:
+    """An `OfflineBC` for ``dataset`` (dims resolved from it), normalized with the observation
+    statistics of ``train_steps`` (an `OfflineSteps`: the training split, when
+    ``config.normalization`` is ``train-split``) or of the whole dataset, initialized from
+    ``config.seed`` (global RNG untouched)."""
     config = resolve_bc_config(config, dataset)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = OfflineBC(config.model)
-    stats = dataset.stats(OBSERVATION_FEATURE)
-    model.set_normalization(stats.mean, stats.std)
+    if config.normalization == "train-split" and train_steps is not None:
+        mean, std = train_steps.observation_statistics()
+    else:
+        stats = dataset.stats(OBSERVATION_FEATURE)
+        mean, std = stats.mean, stats.std
+    model.set_normalization(mean, std)
     return model
 
 

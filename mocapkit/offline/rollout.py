@@ -42,14 +42,21 @@ class RolloutResult:
         return {key: value for key, value in asdict(self).items() if value is not None}
 
 
+StartState = Callable[[Any, int], dict]
+"""(environment after its reset, episode index) -> the observation after putting the
+environment in that episode's start state (`AntMazeStarts`)."""
+
+
 def rollout(env_id: str, policy: Policy, latents: LatentSource, episodes: int, seed: int = 0,
             history: int = 1, max_steps: int | None = None,
             env_kwargs: dict[str, Any] | None = None,
-            reset_options: Callable[[int], dict | None] | None = None) -> RolloutResult:
+            reset_options: Callable[[int], dict | None] | None = None,
+            start: StartState | None = None) -> RolloutResult:
     """Run ``episodes`` episodes of ``env_id`` (built with the D4RL arguments of its family,
     ``env_kwargs`` overriding them), each until it terminates, its time limit truncates it, or
     ``max_steps`` steps. ``reset_options(i)`` gives episode i's ``env.reset`` options (AntMaze:
-    ``{"goal_cell": (row, col), "reset_cell": (row, col)}``)."""
+    ``{"goal_cell": (row, col), "reset_cell": (row, col)}``); ``start`` then puts the
+    environment in episode i's start state (a demonstration's: `AntMazeStarts`)."""
     family = env_family(env_id)
     env = make_env(env_id, **(env_kwargs or {}))
     low, high = env.action_space.low, env.action_space.high
@@ -58,8 +65,13 @@ def rollout(env_id: str, policy: Policy, latents: LatentSource, episodes: int, s
         for episode in range(episodes):
             options = reset_options(episode) if reset_options else None
             observation, info = env.reset(seed=seed + episode, options=options)
+            success = bool(info.get("success", False))
+            if start is not None:
+                observation = start(env, episode)
+                success = family == "antmaze" and bool(np.linalg.norm(
+                    observation["achieved_goal"] - observation["desired_goal"]) <= SUCCESS_M)
             stack = np.repeat(observation["observation"][None], history, axis=0)
-            total, success, steps = 0.0, bool(info.get("success", False)), 0
+            total, steps = 0.0, 0
             while max_steps is None or steps < max_steps:
                 action = policy(stack, latents(episode, steps, stack))
                 action = np.clip(action, low, high).astype(env.action_space.dtype)
@@ -88,6 +100,36 @@ def rollout(env_id: str, policy: Policy, latents: LatentSource, episodes: int, s
         result.completed_subtasks_mean = float(
             np.mean([r["completed_subtasks"] for r in records])) if records else 0.0
     return result
+
+
+SUCCESS_M = 0.45
+"""AntMaze's success distance (m)."""
+
+
+class AntMazeStarts:
+    """Rollout episode i starts where dataset episode ``clips[i % len(clips)]`` started: the
+    ant's stored ``qpos`` (15) and ``qvel`` (14) and the episode's goal (2), put into the
+    environment after its reset (a `StartState`)."""
+
+    def __init__(self, steps, clips: Sequence[int]):
+        self.clips = list(clips)
+        self.states = {}
+        for clip in dict.fromkeys(self.clips):
+            arrays = steps.dataset.read_clip(steps.clip_ids[clip], list(STATE_INFOS)).arrays
+            self.states[clip] = tuple(np.asarray(arrays[name][0], np.float64)
+                                      for name in STATE_INFOS)
+
+    def __call__(self, env, episode: int) -> dict:
+        qpos, qvel, goal = self.states[self.clips[episode % len(self.clips)]]
+        maze = env.unwrapped
+        maze.goal = goal.copy()
+        maze.update_target_site_pos()
+        maze.ant_env.set_state(qpos, qvel)
+        return maze._get_obs(maze.ant_env._get_obs())
+
+
+STATE_INFOS = ("infos.qpos", "infos.qvel", "infos.goal")
+"""What an AntMaze dataset records of each episode's state (Minari v1 and `d4rl collect`)."""
 
 
 def numpy_policy(model, device: str | torch.device = "cpu") -> Policy:

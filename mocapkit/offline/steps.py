@@ -105,6 +105,13 @@ class OfflineSteps(torch.utils.data.Dataset):
         """A whole batch for `torch.utils.data.DataLoader` (collate with `collate_items`)."""
         return self.batch(indices)
 
+    def observation_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension mean and standard deviation (D,) of the observations s_t at the
+        items' steps (float64): the statistics of this split alone."""
+        rows = self._obs_start[self.item_clip] + self.item_step
+        values = self.observations[rows].astype(np.float64)
+        return values.mean(0), values.std(0)
+
     def episode_futures(self, clip_index: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Encoder inputs for every step of episode ``clip_ids[clip_index]``: futures (T, F, D)
         and their mask (T, F)."""

@@ -73,7 +73,7 @@ def fit_bc(config: BCTrainConfig, data: Dataset, run: RunDir, ctx: DistContext
     interval's loss terms as ``final_train_*``.
     """
     train, val = split_steps(config, data)
-    model = build_bc_model(config, data)
+    model = build_bc_model(config, data, train)
     batches = dataset_batches(train, config.batch_size, config.seed, ctx.rank, ctx.world_size,
                               config.num_workers)
     validate = (lambda m: action_errors(m, val)) if len(val) else None

@@ -19,6 +19,10 @@ from mocapkit.errors import UsageError
 from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
 
+NORMALIZATIONS = ("train-split", "dataset")
+"""Where input statistics come from: the training split only (validation frames unseen), or the
+whole dataset's manifest (runs made before the split statistics)."""
+
 
 @dataclass
 class TrainConfig:
@@ -66,14 +70,17 @@ class VAETrainConfig(TrainConfig):
     steps: int = 100_000
     batch_size: int = 128
     window: int = 256  # frames per training window (the caller builds its windows with it)
+    normalization: str = "train-split"  # feature statistics of: train-split | dataset
     data: str | None = None  # the motion dataset trained on (absolute path; `--resume` reads it)
     model: VAEConfig = field(default_factory=VAEConfig)
 
     kind: typing.ClassVar[str] = "vae"
+    LEGACY_DEFAULTS: typing.ClassVar[dict[str, Any]] = {"normalization": "dataset"}
+    """Runs written before a setting existed behaved as these values."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_fields(self, window=at_least(1))
+        check_fields(self, window=at_least(1), normalization=one_of(*NORMALIZATIONS))
 
 
 @dataclass
