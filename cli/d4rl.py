@@ -20,6 +20,10 @@ app = typer.Typer(
 )
 
 
+DATASET_ID = typer.Option(..., "--dataset-id", help="Minari id to create, namespace/name-vN, "
+                          "under $MINARI_DATASETS_PATH.")
+
+
 @app.command("collect")
 @command(writes=True)
 def collect(
@@ -28,8 +32,7 @@ def collect(
     episodes: int = typer.Option(..., "--episodes", min=1, help="Episodes to record."),
     max_steps: int = typer.Option(..., "--max-steps", "-T", min=1, help="Steps per episode at "
                                   "most (the env's time limit or termination may end it first)."),
-    dataset_id: str = typer.Option(..., "--dataset-id", help="Minari id to create, "
-                                   "namespace/name-vN, under $MINARI_DATASETS_PATH."),
+    dataset_id: str = DATASET_ID,
     policy: str = typer.Option("random", "--policy", help="Action source: random (uniform "
                                "over the action space) or a `train bc` RUN (a random latent "
                                "per episode, or latents from --prior)."),
@@ -70,8 +73,7 @@ def generate(
                              "AntMaze_Medium-v4 / _Large-v4 maps (a file's g cells as goals)."),
     samples: int = typer.Option(..., "--samples", min=1, help="Environment steps in all (D4RL: "
                                 "1,000,000 = 1,000 episodes of 1,000 steps)."),
-    dataset_id: str = typer.Option(..., "--dataset-id", help="Minari id to create, "
-                                   "namespace/name-vN, under $MINARI_DATASETS_PATH."),
+    dataset_id: str = DATASET_ID,
     policy: str = typer.Option("random", "--policy", help="random (uniform actions) or a "
                                "goal-reaching ant policy RUN (mocapkit.rl.antgoal); the policy "
                                "mocapkit ships becomes the default once it is packaged."),

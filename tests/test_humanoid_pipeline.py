@@ -12,6 +12,8 @@ from mocapkit.pipelines import humanoid
 from mocapkit.shards.dataset import Dataset
 from mocapkit.sources.cmu import bundled_clip
 
+from cli_helpers import assert_picture
+
 runner = CliRunner()
 TINY = {"vae": {"steps": 4, "batch_size": 4, "window": 32, "checkpoint_every": 2,
                 "model.channels": 16, "val_clips": "CMU_001_01:267-334"},
@@ -84,6 +86,7 @@ def test_quickstart_refuses_an_out_it_did_not_write(tmp_path, occupant):
     assert "is not a quickstart directory" in result.output
     assert not (tmp_path / "qs" / "source").exists()
 
+
 @pytest.mark.slow
 def test_quickstart_end_to_end(tmp_path):
     result = runner.invoke(app, ["quickstart", "--out", str(tmp_path / "qs"), "--device", "cpu"])
@@ -92,3 +95,13 @@ def test_quickstart_end_to_end(tmp_path):
         assert name in result.output and (tmp_path / "qs" / name).is_dir()
     metrics = json.loads((tmp_path / "qs" / "vae" / "metrics.json").read_text())
     assert metrics["train_mpjpe_cm"] < 5.0
+    text = " ".join(result.output.split())
+    pictures = [tmp_path / "qs" / "vae" / "curves.png", tmp_path / "qs" / "prior" / "curves.png",
+                *sorted((tmp_path / "qs" / "samples" / "figures").glob("*.png"))]
+    assert len(pictures) == 2 + 3 * 2  # 3 samples: paths and filmstrip each
+    for picture in pictures:
+        assert str(picture) in text  # the quickstart prints where its pictures are
+        assert_picture(picture)
+    for step in ("view the motion in Foxglove", "/mocapkit/transforms", "mocapkit convert",
+                 "what the numbers mean", "validation MPJPE"):
+        assert step in text, step

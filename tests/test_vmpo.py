@@ -362,3 +362,42 @@ def test_comic_policy_trains_without_latents_and_acts_from_references(clips, tmp
     assert policy.act(obs, torch.zeros(4, 6)).shape == (4, 56)
     with pytest.raises(UsageError, match="reference_rel_joints"):
         policy.act({k: v for k, v in obs.items() if k != "reference_rel_joints"})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_vmpo_learns_to_track_the_bundled_clip(seed, tmp_path, tmp_path_factory):
+    """`train lowlevel` (CoMic-style policy, 2 x 128, 8 envs, lr 3e-4) on 48-frame segments of
+    the bundled CMU clip: after 300 updates the policy's reward per step from the segment starts
+    beats zero actions by at least 0.05 (zero actions: ~0.17)."""
+    import gzip
+
+    from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
+    from mocapkit.shards.writer import DatasetWriter
+    from mocapkit.sources.cmu import bundled_clip
+
+    runner = CliRunner()
+    work = tmp_path_factory.getbasetemp() / "vmpo_learns"
+    segments = work / "segments"
+    if not segments.exists():  # the first seed makes them
+        amc, asf = bundled_clip()
+        work.mkdir(exist_ok=True)
+        (work / "01_01.amc").write_bytes(gzip.decompress(amc.read_bytes()))
+        (work / "01.asf").write_bytes(gzip.decompress(asf.read_bytes()))
+        result = runner.invoke(app, ["convert", str(work / "01_01.amc"), "--out",
+                                     str(work / "cmu"), "--format", "h5"])
+        assert result.exit_code == 0, result.output
+        with DatasetWriter(segments, "motion", MOTION_ARRAYS, formats=("h5",)) as writer:
+            for clip in Dataset.open(work / "cmu").iter_clips(full_precision=True):
+                for start in range(0, clip.num_frames - 48 + 1, 48):
+                    writer.add(dataclasses.replace(
+                        clip, clip_id=f"{clip.clip_id}_{start:04d}",
+                        arrays={k: v[start:start + 48] for k, v in clip.arrays.items()}))
+    run = tmp_path / "lowlevel"
+    result = runner.invoke(app, [
+        "train", "lowlevel", "--data", str(segments), "--out", str(run), "--policy-kind", "comic",
+        "--steps", "300", "--envs", "8", "--lr", "3e-4", "--hidden", "128", "--layers", "2",
+        "--target-update-period", "10", "--seed", str(seed), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["eval_reward_per_step"] >= metrics["zero_action_reward_per_step"] + 0.05, metrics
