@@ -1,0 +1,298 @@
+"""The ways a high-level policy uses a latent prior pi_0(z_t | z_<t) (the paper's §3.1-3.3, the
+table of App. C.6), behind one interface the trainer calls.
+
+* `Plain` (``none``): SAC over latents, the paper's "no prior".
+* `Explore`: per environment, with probability eps (annealed linearly to 0 over ``anneal``
+  samples; never with ``anneal`` 0) the environment starts following a sequence sampled from
+  the prior, conditioned on its last ``context`` executed latents at ``temperature``, for
+  k = min(Poisson(lambda) + 1, seq_len - context) steps (seq_len: the prior's, 64). Steps
+  chosen by the prior are stored and trained on like the policy's. An episode's first step has
+  no latent history, so no sequence starts there.
+* `Regularize`: adds delta * D(pi_hi(. | s_t) || pi_0(. | z_<t)) to the actor loss, the forward
+  KL estimated with one sample z ~ pi_0 as -log pi_hi(z | s_t) summed over dimensions (the
+  normaliser log pi_0(z) has no gradient and is left out); the context is the stored step's
+  last ``context`` executed latents (none at an episode's first step: no term there); delta
+  anneals linearly to 0 over ``anneal`` samples. SAC's entropy term stays; the critic target
+  is SAC's.
+* `Options`: the high level picks z_t; the prior continues it at temperature 0 (the most
+  likely component's mean) for z_{t+1..t+k-1}, from the last ``context`` executed latents
+  ending with z_t (default 1: the option is a function of z_t alone); the low level follows
+  them. Stored steps carry the option's z_t and i, the steps since the decision; the critics
+  also see i and k (`Options.features`: one-hot i over k entries, and k / seq_len) (Whitney et
+  al. 2020). A step i into an option is trained towards
+  sum_{j < k-i} gamma^j r_{t+j} + gamma^(k-i) V(s_{t+k-i}), V(s) = min_j Q'_j(s, z', x_0) -
+  alpha log pi(z' | s) with x_0 the features of a new decision; an episode end inside the
+  option stops the sum there (terminated: no bootstrap; truncated: bootstrap from the final
+  observation).
+
+Random numbers: numpy ``rng`` for the Bernoulli and Poisson draws, a torch ``generator`` for
+the prior's samples; both are the trainer's (reseeded at every checkpoint).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from mocapkit.highlevel.replay import ReplayBuffer
+from mocapkit.models.prior import LatentPrior, TanhGaussianMixture
+
+INTEGRATIONS = ("none", "explore", "regularize", "options")
+Propose = Callable[[np.ndarray], np.ndarray]
+"""Environment indices (n,) -> the policy's latents (n, Z) for them (or uniform ones during
+the warm-up)."""
+
+
+def linear_anneal(initial: float, samples: int, over: int) -> float:
+    """``initial`` falling linearly to 0 at ``over`` samples (constant with ``over`` 0)."""
+    if over <= 0:
+        return float(initial)
+    return float(initial) * max(0.0, 1.0 - samples / over)
+
+
+def capped_poisson_lengths(rng: np.random.Generator, rate: float, cap: int, count: int
+                           ) -> np.ndarray:
+    """(count,) run lengths min(Poisson(rate) + 1, cap)."""
+    return np.minimum(rng.poisson(rate, count) + 1, cap).astype(np.int64)
+
+
+class LatentHistory:
+    """Each environment's executed latents of the current episode (the last ``length``)."""
+
+    def __init__(self, envs: int, latent_dim: int, length: int):
+        self.latents = np.zeros((envs, length, latent_dim), np.float32)  # oldest first
+        self.count = np.zeros(envs, np.int64)
+
+    def reset(self, envs: np.ndarray) -> None:
+        self.count[envs] = 0
+
+    def push(self, latents: np.ndarray) -> None:
+        self.latents = np.roll(self.latents, -1, axis=1)
+        self.latents[:, -1] = latents
+        self.count = np.minimum(self.count + 1, self.latents.shape[1])
+
+    def contexts(self, envs: np.ndarray, length: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The last min(count, ``length``) latents of ``envs``, grouped by that length:
+        [(envs of the group, (g, L, Z) latents oldest first), ...]; environments with no
+        history are left out."""
+        available = np.minimum(self.count[envs], length)
+        groups = []
+        for size in np.unique(available):
+            if size == 0:
+                continue
+            members = envs[available == size]
+            groups.append((members, self.latents[members, -size:]))
+        return groups
+
+
+def next_latent_mixture(prior: LatentPrior, contexts: torch.Tensor, counts: torch.Tensor
+                        ) -> TanhGaussianMixture:
+    """pi_0(. | context) for left-aligned (B, L, Z) contexts of ``counts`` (B,) >= 1 latents:
+    the mixture at each row's last real position (causal attention: padding after it does not
+    matter)."""
+    mixture = prior(contexts)
+    index = (counts - 1).clamp_min(0)
+    rows = torch.arange(len(index))
+    return TanhGaussianMixture(mixture.logits[rows, index], mixture.means[rows, index],
+                               mixture.log_stds[rows, index])
+
+
+class Plain:
+    """``none``: the policy's latents, nothing else. Base class of the others."""
+
+    name = "none"
+    critic_extra = 0  # extra critic inputs X
+    context = 0  # executed latents each stored step needs behind it (`Regularize`)
+
+    def __init__(self, envs: int, latent_dim: int, history: int = 64):
+        self.envs, self.latent_dim = envs, latent_dim
+        self.history = LatentHistory(envs, latent_dim, history)
+
+    def reset(self, envs: np.ndarray) -> None:
+        """New episodes start in environments ``envs``."""
+        self.history.reset(envs)
+
+    def act(self, propose: Propose, samples: int, rng: np.random.Generator,
+            generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(latents executed (E, Z), latents stored (E, Z), option steps (E,) or None)."""
+        latents = propose(np.arange(self.envs))
+        self.history.push(latents)
+        return latents, latents, None
+
+    def figures(self, samples: int) -> dict[str, float]:
+        """Schedule values logged at ``samples``."""
+        return {}
+
+    def batch(self, replay: ReplayBuffer, serial: np.ndarray, history: int, gamma: float,
+              samples: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """The SAC batch of rows ``serial`` (`mocapkit.highlevel.sac`)."""
+        reward, discount, reached, _ = replay.forward(serial, np.ones(len(serial), np.int64),
+                                                      gamma)
+        return _base_batch(replay, serial, history, reward, discount, reached)
+
+    def accept(self, replay: ReplayBuffer) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The sampler's extra test for rows (`ReplayBuffer.sample`)."""
+        return None
+
+
+def _base_batch(replay: ReplayBuffer, serial: np.ndarray, history: int, reward: np.ndarray,
+                discount: np.ndarray, reached: np.ndarray) -> dict[str, torch.Tensor]:
+    position = replay.position(serial)
+    return {"observation": torch.from_numpy(replay.observations(serial, history)),
+            "action": torch.from_numpy(replay.latent[position]),
+            "reward": torch.from_numpy(reward), "discount": torch.from_numpy(discount),
+            "next_observation": torch.from_numpy(replay.observations(reached, history))}
+
+
+class Explore(Plain):
+    """See the module docstring."""
+
+    name = "explore"
+
+    def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, eps: float, anneal: int,
+                 rate: float, context: int, temperature: float):
+        seq_len = prior.config.seq_len
+        super().__init__(envs, latent_dim, seq_len)
+        if not 1 <= context < seq_len:
+            raise ValueError(f"explore's context must be in [1, {seq_len - 1}]")
+        self.prior, self.eps, self.anneal, self.rate = prior, eps, anneal, rate
+        self.context_length, self.temperature = context, temperature
+        self.cap = seq_len - context
+        self.queue = np.zeros((envs, self.cap, latent_dim), np.float32)
+        self.remaining = np.zeros(envs, np.int64)
+        self.position = np.zeros(envs, np.int64)
+        self.from_prior = np.zeros(envs, bool)  # which environments the prior drove last step
+
+    def epsilon(self, samples: int) -> float:
+        return linear_anneal(self.eps, samples, self.anneal)
+
+    def figures(self, samples: int) -> dict[str, float]:
+        return {"explore_eps": self.epsilon(samples)}
+
+    def reset(self, envs: np.ndarray) -> None:
+        super().reset(envs)
+        self.remaining[envs] = 0
+
+    def act(self, propose, samples, rng, generator):
+        everyone = np.arange(self.envs)
+        latents = propose(everyone).copy()
+        start = (rng.random(self.envs) < self.epsilon(samples)) & (self.remaining == 0)
+        start &= self.history.count > 0
+        starting = everyone[start]
+        if len(starting):
+            lengths = capped_poisson_lengths(rng, self.rate, self.cap, len(starting))
+            self.remaining[starting] = lengths
+            self.position[starting] = 0
+            for members, context in self.history.contexts(starting, self.context_length):
+                steps = int(self.remaining[members].max())
+                sequence = self.prior.generate(torch.from_numpy(context), steps,
+                                               self.temperature, generator).numpy()
+                self.queue[members, :steps] = sequence
+        following = everyone[self.remaining > 0]
+        latents[following] = self.queue[following, self.position[following]]
+        self.position[following] += 1
+        self.remaining[following] -= 1
+        self.history.push(latents)
+        self.from_prior = np.isin(everyone, following)
+        return latents, latents, None
+
+
+class Regularize(Plain):
+    """See the module docstring."""
+
+    name = "regularize"
+
+    def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, delta: float,
+                 anneal: int, context: int):
+        super().__init__(envs, latent_dim)
+        if not 1 <= context <= prior.config.seq_len:
+            raise ValueError(f"regularize's context must be in [1, {prior.config.seq_len}]")
+        self.prior, self.delta, self.anneal, self.context = prior, delta, anneal, context
+
+    def weight(self, samples: int) -> float:
+        return linear_anneal(self.delta, samples, self.anneal)
+
+    def figures(self, samples: int) -> dict[str, float]:
+        return {"prior_delta": self.weight(samples)}
+
+    def batch(self, replay, serial, history, gamma, samples, generator):
+        out = super().batch(replay, serial, history, gamma, samples, generator)
+        contexts, counts = replay.contexts(serial, self.context)
+        counts_t = torch.from_numpy(counts)
+        with torch.no_grad():
+            mixture = next_latent_mixture(self.prior, torch.from_numpy(contexts), counts_t)
+            out["prior_latent"] = mixture.sample(1.0, generator)
+        out["prior_weight"] = (counts_t > 0).float() * self.weight(samples)
+        return out
+
+
+class Options(Plain):
+    """See the module docstring."""
+
+    name = "options"
+
+    def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, length: int,
+                 context: int = 1, temperature: float = 0.0):
+        super().__init__(envs, latent_dim, prior.config.seq_len)
+        if not 1 <= length <= prior.config.seq_len:
+            raise ValueError(f"the option length must be in [1, {prior.config.seq_len}]")
+        if not 1 <= context <= prior.config.seq_len:
+            raise ValueError(f"options' context must be in [1, {prior.config.seq_len}]")
+        self.prior, self.length, self.context_length = prior, length, context
+        self.temperature, self.seq_len = temperature, prior.config.seq_len
+        self.critic_extra = length + 1
+        self.plan = np.zeros((envs, length, latent_dim), np.float32)
+        self.step = np.zeros(envs, np.int64)  # steps into each environment's option
+
+    def features(self, steps: np.ndarray) -> np.ndarray:
+        """(N, k + 1) critic inputs of steps i (N,) into an option: one-hot i, k / seq_len."""
+        out = np.zeros((len(steps), self.length + 1), np.float32)
+        out[np.arange(len(steps)), steps] = 1.0
+        out[:, -1] = self.length / self.seq_len
+        return out
+
+    def reset(self, envs: np.ndarray) -> None:
+        super().reset(envs)
+        self.step[envs] = 0
+
+    def act(self, propose, samples, rng, generator):
+        everyone = np.arange(self.envs)
+        deciding = everyone[self.step == 0]
+        if len(deciding):
+            decisions = propose(deciding)
+            self.plan[deciding, 0] = decisions
+            if self.length > 1:
+                # the decision joins the history for the expansion; pushed for real below
+                history = LatentHistory(len(deciding), self.latent_dim,
+                                        self.history.latents.shape[1])
+                history.latents[:] = np.roll(self.history.latents[deciding], -1, axis=1)
+                history.latents[:, -1] = decisions
+                history.count = np.minimum(self.history.count[deciding] + 1,
+                                           history.latents.shape[1])
+                for members, context in history.contexts(np.arange(len(deciding)),
+                                                          self.context_length):
+                    expansion = self.prior.generate(torch.from_numpy(context), self.length - 1,
+                                                    self.temperature, generator).numpy()
+                    self.plan[deciding[members], 1:] = expansion
+        steps = self.step.copy()
+        executed = self.plan[everyone, steps]
+        stored = self.plan[:, 0].copy()
+        self.history.push(executed)
+        self.step = (self.step + 1) % self.length
+        return executed, stored, steps
+
+    def batch(self, replay, serial, history, gamma, samples, generator):
+        steps = replay.option_step[replay.position(serial)].astype(np.int64)
+        reward, discount, reached, _ = replay.forward(serial, self.length - steps, gamma)
+        out = _base_batch(replay, serial, history, reward, discount, reached)
+        out["critic_input"] = torch.from_numpy(self.features(steps))
+        out["decision_input"] = torch.from_numpy(self.features(np.zeros_like(steps)))
+        return out
+
+    def accept(self, replay):
+        def complete(serial: np.ndarray) -> np.ndarray:
+            steps = replay.option_step[replay.position(serial)].astype(np.int64)
+            return replay.forward(serial, self.length - steps, 1.0)[3]
+        return complete
