@@ -8,7 +8,8 @@ import typer
 
 from mocapkit import __version__
 from mocapkit.cli import (
-    convert, d4rl, datasets, doctor, encode, humanoid, lowlevel, plot, run, sample, train,
+    convert, d4rl, datasets, doctor, encode, highlevel, humanoid, lowlevel, plot, run, sample,
+    train,
 )
 
 app = typer.Typer(
@@ -50,6 +51,7 @@ app.add_typer(d4rl.app, name="d4rl")
 app.add_typer(train.app, name="train")
 train.app.command("lowlevel")(lowlevel.train_lowlevel)
 train.app.command("bc")(d4rl.train_bc)
+train.app.command("highlevel")(highlevel.train_highlevel)
 app.command("encode")(encode.encode)
 app.command("sample")(sample.sample)
 app.add_typer(run.app, name="run")

@@ -15,6 +15,7 @@ import torch
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import read_json
+from mocapkit.highlevel.trainer import HighLevelTrainConfig, load_highlevel
 from mocapkit.offline.models import BCTrainConfig
 from mocapkit.offline.training import load_bc
 from mocapkit.rl.lowlevel import LowLevelTrainConfig
@@ -37,6 +38,7 @@ RUN_KINDS: dict[str, RunKind] = {
     "prior": RunKind(PriorTrainConfig, load_prior, "train prior"),
     "bc": RunKind(BCTrainConfig, load_bc, "train bc"),
     "lowlevel": RunKind(LowLevelTrainConfig, load_lowlevel, "train lowlevel"),
+    "highlevel": RunKind(HighLevelTrainConfig, load_highlevel, "train highlevel"),
 }
 
 

@@ -2,12 +2,12 @@
 table of App. C.6), behind one interface the trainer calls.
 
 * `Plain` (``none``): SAC over latents, the paper's "no prior".
-* `Explore`: per environment, with probability eps (annealed linearly to 0 over ``anneal``
-  samples; never with ``anneal`` 0) the environment starts following a sequence sampled from
-  the prior, conditioned on its last ``context`` executed latents at ``temperature``, for
-  k = min(Poisson(lambda) + 1, seq_len - context) steps (seq_len: the prior's, 64). Steps
-  chosen by the prior are stored and trained on like the policy's. An episode's first step has
-  no latent history, so no sequence starts there.
+* `Explore`: after the trainer's warm-up, per environment, with probability eps (annealed
+  linearly to 0 over ``anneal`` samples; never with ``anneal`` 0) the environment starts
+  following a sequence sampled from the prior, conditioned on its last ``context`` executed
+  latents at ``temperature``, for k = min(Poisson(lambda) + 1, seq_len - context) steps
+  (seq_len: the prior's, 64). Steps chosen by the prior are stored and trained on like the
+  policy's. An episode's first step has no latent history, so no sequence starts there.
 * `Regularize`: adds delta * D(pi_hi(. | s_t) || pi_0(. | z_<t)) to the actor loss, the forward
   KL estimated with one sample z ~ pi_0 as -log pi_hi(z | s_t) summed over dimensions (the
   normaliser log pi_0(z) has no gradient and is left out); the context is the stored step's
@@ -69,21 +69,25 @@ class LatentHistory:
         self.count[envs] = 0
 
     def push(self, latents: np.ndarray) -> None:
-        self.latents = np.roll(self.latents, -1, axis=1)
+        self.latents[:, :-1] = self.latents[:, 1:]
         self.latents[:, -1] = latents
         self.count = np.minimum(self.count + 1, self.latents.shape[1])
 
-    def contexts(self, envs: np.ndarray, length: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The last min(count, ``length``) latents of ``envs``, grouped by that length:
-        [(envs of the group, (g, L, Z) latents oldest first), ...]; environments with no
-        history are left out."""
-        available = np.minimum(self.count[envs], length)
+    def contexts(self, envs: np.ndarray, length: int, then: np.ndarray | None = None
+                 ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The last min(count, ``length``) latents of ``envs`` (followed by ``then`` (n, Z)
+        where given), grouped by that length: [(indices into ``envs``, (g, L, Z) latents oldest
+        first), ...]; environments with no history are left out."""
+        latents, count = self.latents[envs], self.count[envs]
+        if then is not None:
+            latents = np.concatenate([latents[:, 1:], then[:, None]], axis=1)
+            count = np.minimum(count + 1, latents.shape[1])
+        available = np.minimum(count, length)
         groups = []
         for size in np.unique(available):
-            if size == 0:
-                continue
-            members = envs[available == size]
-            groups.append((members, self.latents[members, -size:]))
+            if size > 0:
+                members = np.flatnonzero(available == size)
+                groups.append((members, latents[members, -size:]))
         return groups
 
 
@@ -102,6 +106,9 @@ def next_latent_mixture(prior: LatentPrior, contexts: torch.Tensor, counts: torc
 class Plain:
     """``none``: the policy's latents, nothing else. Base class of the others."""
 
+    prior: LatentPrior | None = None
+    temperature = 1.0
+
     name = "none"
     critic_extra = 0  # extra critic inputs X
     context = 0  # executed latents each stored step needs behind it (`Regularize`)
@@ -115,8 +122,10 @@ class Plain:
         self.history.reset(envs)
 
     def act(self, propose: Propose, samples: int, rng: np.random.Generator,
-            generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(latents executed (E, Z), latents stored (E, Z), option steps (E,) or None)."""
+            generator: torch.Generator, warmup: bool = False
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(latents executed (E, Z), latents stored (E, Z), option steps (E,) or None) at
+        ``samples``; ``warmup``: the trainer's uniform warm-up (no prior sequences start)."""
         latents = propose(np.arange(self.envs))
         self.history.push(latents)
         return latents, latents, None
@@ -124,6 +133,14 @@ class Plain:
     def figures(self, samples: int) -> dict[str, float]:
         """Schedule values logged at ``samples``."""
         return {}
+
+    def _generate(self, context: np.ndarray, steps: int, generator: torch.Generator
+                  ) -> np.ndarray:
+        """(g, steps, Z) continuations of (g, L, Z) contexts by the prior."""
+        device = next(self.prior.parameters()).device
+        with torch.inference_mode():
+            return self.prior.generate(torch.from_numpy(context).to(device), steps,
+                                       self.temperature, generator).cpu().numpy()
 
     def batch(self, replay: ReplayBuffer, serial: np.ndarray, history: int, gamma: float,
               samples: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
@@ -175,10 +192,11 @@ class Explore(Plain):
         super().reset(envs)
         self.remaining[envs] = 0
 
-    def act(self, propose, samples, rng, generator):
+    def act(self, propose, samples, rng, generator, warmup=False):
         everyone = np.arange(self.envs)
         latents = propose(everyone).copy()
-        start = (rng.random(self.envs) < self.epsilon(samples)) & (self.remaining == 0)
+        eps = 0.0 if warmup else self.epsilon(samples)
+        start = (rng.random(self.envs) < eps) & (self.remaining == 0)
         start &= self.history.count > 0
         starting = everyone[start]
         if len(starting):
@@ -186,10 +204,9 @@ class Explore(Plain):
             self.remaining[starting] = lengths
             self.position[starting] = 0
             for members, context in self.history.contexts(starting, self.context_length):
-                steps = int(self.remaining[members].max())
-                sequence = self.prior.generate(torch.from_numpy(context), steps,
-                                               self.temperature, generator).numpy()
-                self.queue[members, :steps] = sequence
+                envs = starting[members]
+                steps = int(self.remaining[envs].max())
+                self.queue[envs, :steps] = self._generate(context, steps, generator)
         following = everyone[self.remaining > 0]
         latents[following] = self.queue[following, self.position[following]]
         self.position[following] += 1
@@ -220,9 +237,11 @@ class Regularize(Plain):
     def batch(self, replay, serial, history, gamma, samples, generator):
         out = super().batch(replay, serial, history, gamma, samples, generator)
         contexts, counts = replay.contexts(serial, self.context)
-        counts_t = torch.from_numpy(counts)
+        device = next(self.prior.parameters()).device
+        counts_t = torch.from_numpy(counts).to(device)
         with torch.no_grad():
-            mixture = next_latent_mixture(self.prior, torch.from_numpy(contexts), counts_t)
+            mixture = next_latent_mixture(self.prior, torch.from_numpy(contexts).to(device),
+                                          counts_t)
             out["prior_latent"] = mixture.sample(1.0, generator)
         out["prior_weight"] = (counts_t > 0).float() * self.weight(samples)
         return out
@@ -257,25 +276,17 @@ class Options(Plain):
         super().reset(envs)
         self.step[envs] = 0
 
-    def act(self, propose, samples, rng, generator):
+    def act(self, propose, samples, rng, generator, warmup=False):
         everyone = np.arange(self.envs)
         deciding = everyone[self.step == 0]
         if len(deciding):
             decisions = propose(deciding)
             self.plan[deciding, 0] = decisions
-            if self.length > 1:
-                # the decision joins the history for the expansion; pushed for real below
-                history = LatentHistory(len(deciding), self.latent_dim,
-                                        self.history.latents.shape[1])
-                history.latents[:] = np.roll(self.history.latents[deciding], -1, axis=1)
-                history.latents[:, -1] = decisions
-                history.count = np.minimum(self.history.count[deciding] + 1,
-                                           history.latents.shape[1])
-                for members, context in history.contexts(np.arange(len(deciding)),
-                                                          self.context_length):
-                    expansion = self.prior.generate(torch.from_numpy(context), self.length - 1,
-                                                    self.temperature, generator).numpy()
-                    self.plan[deciding[members], 1:] = expansion
+            if self.length > 1:  # continued from the history ending with the decision
+                for members, context in self.history.contexts(deciding, self.context_length,
+                                                              then=decisions):
+                    self.plan[deciding[members], 1:] = self._generate(context, self.length - 1,
+                                                                      generator)
         steps = self.step.copy()
         executed = self.plan[everyone, steps]
         stored = self.plan[:, 0].copy()

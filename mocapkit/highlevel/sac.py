@@ -159,12 +159,16 @@ class SACLearner(nn.Module):
         """pi_hi(. | s) for raw (B, O) observations."""
         return self.actor(self.standardize(observation))
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, observation: Tensor, deterministic: bool = False,
             generator: torch.Generator | None = None) -> Tensor:
         """(B, Z) latents for raw (B, O) observations: samples, or tanh(mean)."""
         distribution = self.policy(observation)
-        return distribution.mode() if deterministic else distribution.rsample(generator)[0]
+        if deterministic:
+            return distribution.mode()
+        noise = torch.randn(distribution.mean.shape, generator=generator,
+                            device=distribution.mean.device)
+        return torch.tanh(distribution.mean + distribution.log_std.exp() * noise)
 
     # -- learning -------------------------------------------------------------------------------
     def _q(self, critic: TwinCritic, observation: Tensor, latent: Tensor,
@@ -172,31 +176,38 @@ class SACLearner(nn.Module):
         parts = [observation, latent] + ([extra] if extra is not None else [])
         return critic(torch.cat(parts, -1))
 
+    @torch.no_grad()
+    def critic_target(self, batch: dict[str, Tensor], generator: torch.Generator | None = None
+                      ) -> Tensor:
+        """(B,) y = reward + discount * (min_j Q'_j(s', z', x_0) - alpha log pi(z' | s')),
+        z' ~ pi(. | s') drawn from ``generator``."""
+        next_observation = self.standardize(batch["next_observation"])
+        next_latent, next_log_prob = self.actor(next_observation).rsample(generator)
+        next_q = self._q(self.target_critic, next_observation, next_latent,
+                         batch.get("decision_input")).min(0).values
+        value = next_q - self.log_alpha.exp() * next_log_prob
+        return batch["reward"] + batch["discount"] * value
+
     def update(self, batch: dict[str, Tensor], generator: torch.Generator | None = None
                ) -> dict[str, Tensor]:
         """One critic, actor and temperature step and the Polyak update on ``batch`` (see the
         module docstring); returns the detached loss terms."""
         observation = self.standardize(batch["observation"])
-        next_observation = self.standardize(batch["next_observation"])
         decision = batch.get("decision_input")
         alpha = self.log_alpha.exp().detach()
 
-        with torch.no_grad():
-            next_latent, next_log_prob = self.actor(next_observation).rsample(generator)
-            next_q = self._q(self.target_critic, next_observation, next_latent, decision)
-            target = batch["reward"] + batch["discount"] * (next_q.min(0).values
-                                                            - alpha * next_log_prob)
+        target = self.critic_target(batch, generator)
         q = self._q(self.critic, observation, batch["action"], batch.get("critic_input"))
         critic_loss = (q - target).square().sum(0).mean()
         self._step("critic", critic_loss)
 
         distribution = self.actor(observation)
         latent, log_prob = distribution.rsample(generator)
-        self.critic.requires_grad_(False)
+        self._critic_grads(False)
         try:
             q_pi = self._q(self.critic, observation, latent, decision).min(0).values
         finally:
-            self.critic.requires_grad_(True)
+            self._critic_grads(True)
         actor_loss = (alpha * log_prob - q_pi).mean()
         terms = {}
         if "prior_latent" in batch:
@@ -215,6 +226,10 @@ class SACLearner(nn.Module):
         terms.update(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha,
                      entropy=-log_prob.mean(), q_mean=q.mean(), target_mean=target.mean())
         return {name: value.detach() for name, value in terms.items()}
+
+    def _critic_grads(self, enabled: bool) -> None:
+        for parameter in self.optimizers["critic"].param_groups[0]["params"]:
+            parameter.requires_grad_(enabled)
 
     def _step(self, name: str, loss: Tensor) -> None:
         optimizer = self.optimizers[name]

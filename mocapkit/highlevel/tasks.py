@@ -84,7 +84,7 @@ class FrozenLowLevel:
         self.history = model.config.history
         self.latent_dim = model.config.latent_dim
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def __call__(self, stacks: np.ndarray, latents: np.ndarray) -> np.ndarray:
         return self.model.act(torch.as_tensor(stacks, device=self.device),
                               torch.as_tensor(latents, device=self.device)).cpu().numpy()

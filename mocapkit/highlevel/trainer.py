@@ -34,6 +34,7 @@ low level and the prior; a resume with other inputs is refused.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import time
 import typing
@@ -53,8 +54,15 @@ from mocapkit.fileio import atomic_path
 from mocapkit.highlevel.integrations import INTEGRATIONS, Explore, Options, Plain, Regularize
 from mocapkit.highlevel.replay import ReplayBuffer
 from mocapkit.highlevel.sac import SACConfig, SACLearner
-from mocapkit.highlevel.tasks import FrozenLowLevel, VectorTask, make_task, task_family
+from mocapkit.highlevel.tasks import (
+    FrozenLowLevel,
+    VectorTask,
+    check_task_env,
+    make_task,
+    task_family,
+)
 from mocapkit.interrupts import raise_if_pending
+from mocapkit.outputs import pause_for_tests
 from mocapkit.progress import Progress
 from mocapkit.train.config import TrainConfig, config_to_dict, replace_config
 from mocapkit.train.distributed import DistContext
@@ -188,6 +196,44 @@ def highlevel_config(task: str, preset: str = "offline", integration: str = "non
     base = HighLevelTrainConfig(task=task, preset=preset, integration=integration,
                                 **PRESETS[preset], **defaults)
     return replace_config(base, **overrides)
+
+
+def resolve_highlevel_config(config: HighLevelTrainConfig, lowlevel: TrainedRun
+                             ) -> HighLevelTrainConfig:
+    """``config`` with its environment (the low level's dataset's evaluation spec,
+    `mocapkit.offline.evaluate.env_spec_of`, unless the config records one already: a resumed
+    run) and dimensions (O, H, Z) for the ``train bc`` run ``lowlevel``; UsageError when the
+    low level is not one of the task's."""
+    from mocapkit.offline.evaluate import env_spec_of
+    from mocapkit.offline.models import OfflineBC
+    from mocapkit.offline.training import open_offline
+
+    family = task_family(config.task)
+    if not isinstance(lowlevel.model, OfflineBC):
+        raise UsageError(f"--lowlevel {lowlevel.run} is not a train bc run")
+    bc = lowlevel.config
+    if bc.env != family:
+        raise UsageError(f"--task {config.task}, but --lowlevel {lowlevel.run} is a {bc.env} "
+                         "policy")
+    env_id, env_kwargs = config.env_id, dict(config.env_kwargs)
+    if env_id is None:
+        if bc.data is None:
+            raise UsageError(f"{lowlevel.run}: no dataset recorded in config.json, so no "
+                             "environment to learn in")
+        env_id, env_kwargs = env_spec_of(open_offline(bc.data))
+    check_task_env(config.task, env_id, env_kwargs)
+    model = bc.model
+    observation_dim = model.observation_dim + (4 if family == "antmaze" else 0)
+    history = 1 if family == "antmaze" else model.history
+    for name, value in (("observation_dim", observation_dim), ("history", history),
+                        ("latent_dim", model.latent_dim)):
+        recorded = getattr(config, name)
+        if recorded not in (0, value) and not (name == "history" and recorded == 1):
+            raise UsageError(f"the run was made for {name} {recorded}; --lowlevel "
+                             f"{lowlevel.run} gives {value}")
+    return dataclasses.replace(config, env_id=env_id, env_kwargs=env_kwargs,
+                               observation_dim=observation_dim, history=history,
+                               latent_dim=model.latent_dim)
 
 
 def replay_bytes(config: HighLevelTrainConfig) -> int:
@@ -418,8 +464,9 @@ class HighLevelRun:
 
     def act_and_step(self, interval: _Interval) -> None:
         tick = time.perf_counter()
-        executed, stored, option_steps = self.integration.act(self.propose, self.samples,
-                                                              self.rng, self.act_generator)
+        executed, stored, option_steps = self.integration.act(
+            self.propose, self.samples, self.rng, self.act_generator,
+            warmup=self.samples < self.config.warmup_samples)
         acted = time.perf_counter()
         result = self.task.step(executed)
         interval.act_s += acted - tick
@@ -604,6 +651,7 @@ def _train(state: HighLevelRun, config: HighLevelTrainConfig, run: RunDir) -> di
                              f"{config.integration} ({config.preset})")
                 state.checkpoint(final=final)
                 if not final:
+                    pause_for_tests("highlevel-checkpointed")
                     state.start_segment()
     finally:
         progress.close()
