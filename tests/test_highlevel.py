@@ -129,11 +129,6 @@ def test_replay_stores_each_observation_once_and_links_the_steps():
     np.testing.assert_array_equal(replay.observations(replay.next[[0, 2, 5]])[:, 0], [1, 3, 105])
     np.testing.assert_array_equal(replay.observations(np.array([2, 4, 5]), history=3),
                                   [[0, 1, 2], [103, 103, 103], [103, 103, 104]])
-    # contexts: the latents of the steps before, left-aligned, with their count
-    contexts, count = replay.contexts(np.array([0, 2, 5]), 3)
-    np.testing.assert_array_equal(count, [0, 2, 1])
-    np.testing.assert_array_equal(contexts[1, :2, 0], [0, -1])
-    np.testing.assert_array_equal(contexts[2, :1, 0], [-103])
     # n-step sums stop at an episode's end
     total, discount, reached, complete = replay.forward(np.array([0, 1, 4]),
                                                         np.array([2, 5, 5]), 0.5)
@@ -209,8 +204,9 @@ def test_explore_run_lengths_follow_the_capped_poisson_law_and_eps_anneals():
     runs, current, starts, free = [], np.zeros(4, int), 0, 0
     for step in range(6000):
         before = explore.remaining.copy()
-        latents, stored, _ = explore.act(lambda envs: policy[envs], 0, rng, generator)
-        np.testing.assert_array_equal(latents, stored)
+        acted = explore.act(lambda envs: policy[envs], 0, rng, generator)
+        latents = acted.executed
+        np.testing.assert_array_equal(latents, acted.stored)
         following = explore.from_prior
         assert (latents[~following] == 0.5).all() and (latents[following] != 0.5).all()
         new = (before == 0) & following
@@ -230,16 +226,16 @@ def test_explore_sequences_are_the_prior_continuing_the_executed_latents():
                       temperature=0.0)
     explore.reset(np.arange(1))
     rng, generator = np.random.default_rng(0), torch.Generator().manual_seed(0)
-    first, _, _ = explore.act(lambda envs: np.array([[0.3, -0.2]], np.float32), 0, rng,
-                              generator)
+    first = explore.act(lambda envs: np.array([[0.3, -0.2]], np.float32), 0, rng,
+                        generator).executed
     assert not explore.from_prior[0]  # no history at an episode's first step
-    second, _, _ = explore.act(lambda envs: np.array([[0.9, 0.9]], np.float32), 0, rng,
-                               generator)
+    second = explore.act(lambda envs: np.array([[0.9, 0.9]], np.float32), 0, rng,
+                         generator).executed
     length = int(explore.remaining[0]) + 1
     expected = prior.generate(torch.from_numpy(first[None]), length, 0.0)[0].numpy()
     np.testing.assert_allclose(second[0], expected[0], rtol=0, atol=1e-6)
-    rest = [explore.act(lambda envs: np.zeros((1, 2), np.float32), 0, rng, generator)[0][0]
-            for _ in range(length - 1)]
+    rest = [explore.act(lambda envs: np.zeros((1, 2), np.float32), 0, rng, generator)
+            .executed[0] for _ in range(length - 1)]
     np.testing.assert_allclose(np.stack([second[0], *rest]), expected, rtol=0, atol=1e-6)
 
 
@@ -257,19 +253,33 @@ def test_regularize_kl_gradient_moves_the_policy_toward_a_fixed_prior():
     target = torch.tensor([0.6, -0.4])
 
     def trained(delta: float) -> tuple[torch.Tensor, float]:
-        replay = ReplayBuffer(capacity=200, observation_dim=1, latent_dim=2, envs=1)
-        rng = np.random.default_rng(0)
-        replay.start(np.array([0]), np.zeros((1, 1), np.float32))
-        for t in range(150):
-            replay.add(rng.uniform(-1, 1, (1, 2)).astype(np.float32), np.zeros(1, np.float32),
-                       np.array([False]), np.array([t == 149]), rng.normal(size=(1, 1))
-                       .astype(np.float32))
         regularize = Regularize(1, 2, prior, delta=delta, anneal=0, context=1)
-        learner = SACLearner(1, 2, TINY_SAC, lr=3e-3)
+        replay = ReplayBuffer(capacity=200, observation_dim=1, latent_dim=2, envs=1,
+                              columns=regularize.columns)
+        rng = np.random.default_rng(0)
         generator = torch.Generator().manual_seed(0)
+        replay.start(np.array([0]), np.zeros((1, 1), np.float32))
+        regularize.reset(np.arange(1))
+        for t in range(150):
+            acted = regularize.act(lambda envs: rng.uniform(-1, 1, (1, 2)).astype(np.float32),
+                                   0, rng, generator)
+            replay.add(acted.stored, np.zeros(1, np.float32), np.array([False]),
+                       np.array([t == 149]), rng.normal(size=(1, 1)).astype(np.float32),
+                       row=acted.row)
+        # each step stored pi_0(. | the latent before it); none at the episode's first step
+        assert not replay.extra["prior_given"][0] and replay.extra["prior_given"][1:150].all()
+        with torch.no_grad():
+            mixture = prior(torch.from_numpy(replay.latent[9:10])[None])
+        np.testing.assert_allclose(replay.extra["prior_mixture"][10, :2],
+                                   mixture.logits[0, -1].numpy(), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(replay.extra["prior_mixture"][10, 2:6],
+                                   mixture.means[0, -1].flatten().numpy(), rtol=1e-5)
+        learner = SACLearner(1, 2, TINY_SAC, lr=3e-3)
         for _ in range(150):
-            serial = replay.sample(64, rng, context=1)
-            learner.update(regularize.batch(replay, serial, 1, 0.99, 0, generator), generator)
+            serial = replay.sample(64, rng)
+            batch = regularize.batch(replay, serial, 1, 0.99, 0, generator)
+            assert (batch["prior_weight"] == delta * (serial > 0)).all()
+            learner.update(batch, generator)
         observation = torch.zeros(1, 1)
         with torch.no_grad():
             mode = learner.policy(observation).mode()[0]
@@ -360,10 +370,10 @@ def test_options_follow_the_prior_expansion_of_each_decision():
 
     executed, stored, steps = [], [], []
     for _ in range(6):
-        e, s, i = options.act(propose, 0, np.random.default_rng(0), generator)
-        executed.append(e)
-        stored.append(s)
-        steps.append(i)
+        acted = options.act(propose, 0, np.random.default_rng(0), generator)
+        executed.append(acted.executed)
+        stored.append(acted.stored)
+        steps.append(acted.option_step)
     assert asked == [[0, 1], [0, 1]]  # decisions at steps 0 and 4 only
     np.testing.assert_array_equal(np.stack(steps)[:, 0], [0, 1, 2, 3, 0, 1])
     decision = np.array([[0.2, -0.5]], np.float32)
@@ -558,11 +568,11 @@ def test_provenance_and_usage_errors(antmaze, kitchen, tmp_path):
 
 # -- SAC itself -----------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_sac_learns_pendulum_within_15k_samples(tmp_path):
+def test_sac_learns_pendulum_within_10k_samples(tmp_path):
     """Plain SAC over a Box action (the latent is the action): 2 x 64 networks, batch 128, one
     update per sample after 1,000 random ones; the last 10 training episodes average > -400
     (random actions: about -1,200)."""
-    config = highlevel_config("gym:Pendulum-v1", samples=12_000, warmup_samples=1_000,
+    config = highlevel_config("gym:Pendulum-v1", samples=10_000, warmup_samples=1_000,
                               batch_size=128, eval_every=0, eval_episodes=5, log_every=1_000,
                               observation_dim=3, latent_dim=1, sac=SACConfig(hidden=64,
                                                                               layers=2))

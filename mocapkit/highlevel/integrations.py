@@ -9,11 +9,14 @@ table of App. C.6), behind one interface the trainer calls.
   (seq_len: the prior's, 64). Steps chosen by the prior are stored and trained on like the
   policy's. An episode's first step has no latent history, so no sequence starts there.
 * `Regularize`: adds delta * D(pi_hi(. | s_t) || pi_0(. | z_<t)) to the actor loss, the forward
-  KL estimated with one sample z ~ pi_0 as -log pi_hi(z | s_t) summed over dimensions (the
-  normaliser log pi_0(z) has no gradient and is left out); the context is the stored step's
-  last ``context`` executed latents (none at an episode's first step: no term there); delta
-  anneals linearly to 0 over ``anneal`` samples. SAC's entropy term stays; the critic target
-  is SAC's.
+  KL estimated with one fresh sample z ~ pi_0 per update as -log pi_hi(z | s_t) summed over
+  dimensions (the normaliser log pi_0(z) has no gradient and is left out); the context is the
+  step's last ``context`` executed latents (none at an episode's first step: no term there);
+  delta anneals linearly to 0 over ``anneal`` samples. SAC's entropy term stays; the critic
+  target is SAC's. The prior is frozen and a step's context is known when it is taken, so
+  pi_0(. | z_<t) (its mixture's logits, means and log-stds) is computed once while acting and
+  stored with the step (replay columns ``prior_mixture``, ``prior_given``): an update samples
+  from the stored mixtures instead of running the prior on its whole batch.
 * `Options`: the high level picks z_t; the prior continues it at temperature 0 (the most
   likely component's mean) for z_{t+1..t+k-1}, from the last ``context`` executed latents
   ending with z_t (default 1: the option is a function of z_t alone); the low level follows
@@ -32,11 +35,12 @@ the prior's samples; both are the trainer's (reseeded at every checkpoint).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from mocapkit.highlevel.replay import ReplayBuffer
+from mocapkit.highlevel.replay import Columns, ReplayBuffer
 from mocapkit.models.prior import LatentPrior, TanhGaussianMixture
 
 INTEGRATIONS = ("none", "explore", "regularize", "options")
@@ -91,16 +95,14 @@ class LatentHistory:
         return groups
 
 
-def next_latent_mixture(prior: LatentPrior, contexts: torch.Tensor, counts: torch.Tensor
-                        ) -> TanhGaussianMixture:
-    """pi_0(. | context) for left-aligned (B, L, Z) contexts of ``counts`` (B,) >= 1 latents:
-    the mixture at each row's last real position (causal attention: padding after it does not
-    matter)."""
-    mixture = prior(contexts)
-    index = (counts - 1).clamp_min(0)
-    rows = torch.arange(len(index))
-    return TanhGaussianMixture(mixture.logits[rows, index], mixture.means[rows, index],
-                               mixture.log_stds[rows, index])
+@dataclass
+class Acted:
+    """What an integration decided for one lock-step of E environments."""
+
+    executed: np.ndarray  # (E, Z) the latents the low level follows
+    stored: np.ndarray  # (E, Z) the latents the replay stores (options: the decision)
+    option_step: np.ndarray | None = None  # (E,) steps into the option (options)
+    row: dict[str, np.ndarray] = field(default_factory=dict)  # extra replay columns
 
 
 class Plain:
@@ -108,13 +110,12 @@ class Plain:
 
     prior: LatentPrior | None = None
     temperature = 1.0
-
     name = "none"
     critic_extra = 0  # extra critic inputs X
-    context = 0  # executed latents each stored step needs behind it (`Regularize`)
 
     def __init__(self, envs: int, latent_dim: int, history: int = 64):
         self.envs, self.latent_dim = envs, latent_dim
+        self.columns: Columns = {}  # extra replay columns
         self.history = LatentHistory(envs, latent_dim, history)
 
     def reset(self, envs: np.ndarray) -> None:
@@ -122,13 +123,12 @@ class Plain:
         self.history.reset(envs)
 
     def act(self, propose: Propose, samples: int, rng: np.random.Generator,
-            generator: torch.Generator, warmup: bool = False
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(latents executed (E, Z), latents stored (E, Z), option steps (E,) or None) at
-        ``samples``; ``warmup``: the trainer's uniform warm-up (no prior sequences start)."""
+            generator: torch.Generator, warmup: bool = False) -> Acted:
+        """The latents of every environment at ``samples``; ``warmup``: the trainer's uniform
+        warm-up (no prior sequences start)."""
         latents = propose(np.arange(self.envs))
         self.history.push(latents)
-        return latents, latents, None
+        return Acted(latents, latents)
 
     def figures(self, samples: int) -> dict[str, float]:
         """Schedule values logged at ``samples``."""
@@ -213,7 +213,7 @@ class Explore(Plain):
         self.remaining[following] -= 1
         self.history.push(latents)
         self.from_prior = np.isin(everyone, following)
-        return latents, latents, None
+        return Acted(latents, latents)
 
 
 class Regularize(Plain):
@@ -223,10 +223,13 @@ class Regularize(Plain):
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, delta: float,
                  anneal: int, context: int):
-        super().__init__(envs, latent_dim)
+        super().__init__(envs, latent_dim, context)
         if not 1 <= context <= prior.config.seq_len:
             raise ValueError(f"regularize's context must be in [1, {prior.config.seq_len}]")
         self.prior, self.delta, self.anneal, self.context = prior, delta, anneal, context
+        self.components = prior.config.num_components
+        self.width = self.components * (1 + 2 * latent_dim)
+        self.columns = {"prior_mixture": ((self.width,), np.float32), "prior_given": ((), bool)}
 
     def weight(self, samples: int) -> float:
         return linear_anneal(self.delta, samples, self.anneal)
@@ -234,16 +237,34 @@ class Regularize(Plain):
     def figures(self, samples: int) -> dict[str, float]:
         return {"prior_delta": self.weight(samples)}
 
+    def act(self, propose, samples, rng, generator, warmup=False):
+        everyone = np.arange(self.envs)
+        latents = propose(everyone)
+        mixture = np.zeros((self.envs, self.width), np.float32)
+        given = np.zeros(self.envs, bool)
+        device = next(self.prior.parameters()).device
+        for members, context in self.history.contexts(everyone, self.context):
+            with torch.inference_mode():
+                last = self.prior(torch.from_numpy(context).to(device))
+                parts = (last.logits[:, -1], last.means[:, -1].flatten(1),
+                         last.log_stds[:, -1].flatten(1))
+                mixture[members] = torch.cat(parts, -1).cpu().numpy()
+            given[members] = True
+        self.history.push(latents)
+        return Acted(latents, latents, row={"prior_mixture": mixture, "prior_given": given})
+
     def batch(self, replay, serial, history, gamma, samples, generator):
         out = super().batch(replay, serial, history, gamma, samples, generator)
-        contexts, counts = replay.contexts(serial, self.context)
+        position = replay.position(serial)
         device = next(self.prior.parameters()).device
-        counts_t = torch.from_numpy(counts).to(device)
-        with torch.no_grad():
-            mixture = next_latent_mixture(self.prior, torch.from_numpy(contexts).to(device),
-                                          counts_t)
-            out["prior_latent"] = mixture.sample(1.0, generator)
-        out["prior_weight"] = (counts_t > 0).float() * self.weight(samples)
+        params = torch.from_numpy(replay.extra["prior_mixture"][position]).to(device)
+        k, z = self.components, self.latent_dim
+        logits, means, log_stds = params.split((k, k * z, k * z), -1)
+        mixture = TanhGaussianMixture(logits, means.reshape(-1, k, z),
+                                      log_stds.reshape(-1, k, z))
+        out["prior_latent"] = mixture.sample(1.0, generator)
+        given = torch.from_numpy(replay.extra["prior_given"][position]).to(device)
+        out["prior_weight"] = given.float() * self.weight(samples)
         return out
 
 
@@ -289,10 +310,9 @@ class Options(Plain):
                                                                       generator)
         steps = self.step.copy()
         executed = self.plan[everyone, steps]
-        stored = self.plan[:, 0].copy()
         self.history.push(executed)
         self.step = (self.step + 1) % self.length
-        return executed, stored, steps
+        return Acted(executed, self.plan[:, 0].copy(), steps)
 
     def batch(self, replay, serial, history, gamma, samples, generator):
         steps = replay.option_step[replay.position(serial)].astype(np.int64)

@@ -313,8 +313,8 @@ def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner
             def propose(envs: np.ndarray, stacks: torch.Tensor = stacks) -> np.ndarray:
                 return learner.act(stacks[envs], deterministic=True).cpu().numpy()
 
-            latents, _, _ = integration.act(propose, 0, np.random.default_rng(0), generator)
-            result = task.step(latents, active)
+            acted = integration.act(propose, 0, np.random.default_rng(0), generator)
+            result = task.step(acted.executed, active)
             total += np.where(active, result.reward, 0.0)
             steps += active
             success |= active & result.success
@@ -421,9 +421,9 @@ class HighLevelRun:
             data.prior.to(device).eval().requires_grad_(False)
         self.task = build_task(config, data, config.envs, device)
         self.learner = build_learner(config).to(device)
-        self.replay = ReplayBuffer(config.replay_rows, config.observation_dim, config.latent_dim,
-                                   config.envs)
         self.integration = build_integration(config, data.prior, config.envs)
+        self.replay = ReplayBuffer(config.replay_rows, config.observation_dim, config.latent_dim,
+                                   config.envs, self.integration.columns)
         self.samples = self.updates = 0
         self.last_returns: deque[float] = deque(maxlen=10)
         self.episode_return = np.zeros(config.envs)
@@ -464,16 +464,15 @@ class HighLevelRun:
 
     def act_and_step(self, interval: _Interval) -> None:
         tick = time.perf_counter()
-        executed, stored, option_steps = self.integration.act(
-            self.propose, self.samples, self.rng, self.act_generator,
-            warmup=self.samples < self.config.warmup_samples)
-        acted = time.perf_counter()
-        result = self.task.step(executed)
-        interval.act_s += acted - tick
-        interval.env_s += time.perf_counter() - acted
+        acted = self.integration.act(self.propose, self.samples, self.rng, self.act_generator,
+                                     warmup=self.samples < self.config.warmup_samples)
+        decided = time.perf_counter()
+        result = self.task.step(acted.executed)
+        interval.act_s += decided - tick
+        interval.env_s += time.perf_counter() - decided
         ended = result.terminated | result.truncated
-        self.replay.add(stored, result.reward, result.terminated, ended, result.observation,
-                        option_steps)
+        self.replay.add(acted.stored, result.reward, result.terminated, ended,
+                        result.observation, acted.option_step, acted.row)
         self.samples += self.config.envs
         interval.samples += self.config.envs
         if isinstance(self.integration, Explore):
@@ -495,8 +494,9 @@ class HighLevelRun:
         tick = time.perf_counter()
         accept = self.integration.accept(self.replay)
         for _ in range(config.updates):
+            raise_if_pending()  # a burst can take seconds
             serial = self.replay.sample(config.batch_size, self.replay_rng, config.history,
-                                        self.integration.context, accept)
+                                        accept)
             batch = self.integration.batch(self.replay, serial, config.history,
                                            config.sac.gamma, self.samples,
                                            self.update_generator)
