@@ -1,6 +1,9 @@
 """Throughput of `train highlevel` on AntMaze, one process, one torch thread (so the figures are
 per CPU core), against its two parts measured in the same run.
 
+The load of a shared machine drifts, so each preset runs ``--rounds`` rounds of A, B and the
+trainer back to back; the figures are the rounds' medians (``ratios``: every round's).
+
 * A, ``env_lowlevel_samples_per_s``: AntMaze v4 (``AntMaze_Medium_Diverse_GR-v4``, D4RL
   settings) stepped through a frozen 4 x 256 low level (an `OfflineBC` of the ``train bc``
   shape) with uniform random latents, resets included.
@@ -146,44 +149,58 @@ def main() -> None:
     parser.add_argument("--presets", default="offline,cpu,transfer")
     parser.add_argument("--integrations", default="none",
                         help=f"comma-separated, of {', '.join(INTEGRATIONS)} (cpu preset)")
-    parser.add_argument("--warmup", type=int, default=1000, help="warm-up samples (untimed)")
+    parser.add_argument("--warmup", type=int, default=500, help="warm-up samples (untimed)")
     parser.add_argument("--measure", type=int, default=0,
-                        help="timed samples per preset (0: about 20 s each)")
-    parser.add_argument("--env-seconds", type=float, default=10.0)
-    parser.add_argument("--updates", type=int, default=60, help="timed SAC updates (B)")
+                        help="timed samples per round (0: about --seconds at the bound)")
+    parser.add_argument("--seconds", type=float, default=12.0)
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of A, B, end to end")
+    parser.add_argument("--env-seconds", type=float, default=3.0, help="A per round")
+    parser.add_argument("--updates", type=int, default=20, help="timed SAC updates (B) per round")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    a = env_lowlevel_rate(args.env_seconds)
-    b = sac_update_rate(args.updates)
-    result: dict = {"env_lowlevel_samples_per_s": round(a, 1), "sac_updates_per_s": round(b, 2),
-                    "presets": {}, "replay_mb": replay_mb()}
     runs = [(p, "none") for p in args.presets.split(",") if p] + \
         [("cpu", i) for i in args.integrations.split(",") if i and i != "none"]
+    result: dict = {"presets": {}, "replay_mb": replay_mb(), "rounds": args.rounds}
+    rates_a, rates_b = [], []
     for preset, integration in runs:
         u = PRESETS[preset]["updates"] / PRESETS[preset]["update_every"]
-        bound = 1.0 / (1.0 / a + u / b)
-        measure = args.measure or max(200, int(20 * bound) // 50 * 50)
-        figures = end_to_end(preset, integration, args.warmup, measure)
-        figures["target_samples_per_s"] = 0.8 * bound
-        figures["ratio_to_bound"] = figures["end_to_end_samples_per_s"] / bound
+        rounds = []
+        for _ in range(args.rounds):  # A, B and the trainer back to back: the load drifts
+            a, b = env_lowlevel_rate(args.env_seconds), sac_update_rate(args.updates)
+            bound = 1.0 / (1.0 / a + u / b)
+            measure = args.measure or max(200, int(args.seconds * bound) // 50 * 50)
+            figures = end_to_end(preset, integration, args.warmup, measure)
+            figures.update(env_lowlevel_samples_per_s=a, sac_updates_per_s=b,
+                           bound_samples_per_s=bound,
+                           ratio_to_bound=figures["end_to_end_samples_per_s"] / bound)
+            rounds.append(figures)
+            rates_a.append(a)
+            rates_b.append(b)
+        median = {name: float(np.median([r[name] for r in rounds])) for name in rounds[0]}
+        median["target_samples_per_s"] = 0.8 * median["bound_samples_per_s"]
+        median["ratios"] = [round(r["ratio_to_bound"], 3) for r in rounds]
         key = preset if integration == "none" else f"{preset}+{integration}"
         result["presets"][key] = {k: round(v, 3) if isinstance(v, float) else v
-                                  for k, v in figures.items()}
+                                  for k, v in median.items()}
+    result["env_lowlevel_samples_per_s"] = round(float(np.median(rates_a)), 1)
+    result["sac_updates_per_s"] = round(float(np.median(rates_b)), 2)
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["torch_threads"] = torch.get_num_threads()
     if args.json:
         print(json.dumps(result))
         return
-    print(f"A  AntMaze + frozen 4x256 low level, random latents: {a:.0f} samples/s")
-    print(f"B  SAC update, 4x256 actor + twin critics, batch 256: {b:.1f} updates/s")
-    print(f"{'preset':<16}{'u':>7}{'end to end':>12}{'bound':>9}{'ratio':>7}"
+    a, b = result["env_lowlevel_samples_per_s"], result["sac_updates_per_s"]
+    print(f"A  AntMaze + frozen 4x256 low level, random latents: {a:.0f} samples/s (median)")
+    print(f"B  SAC update, 4x256 actor + twin critics, batch 256: {b:.1f} updates/s (median)")
+    print(f"medians of {args.rounds} rounds of A, B and the trainer back to back")
+    print(f"{'preset':<16}{'u':>7}{'A':>6}{'B':>6}{'end to end':>12}{'bound':>8}{'ratio':>7}"
           f"{'act ms':>8}{'env ms':>8}{'update ms':>10}   (target ratio >= 0.80)")
     for key, row in result["presets"].items():
-        bound = row["target_samples_per_s"] / 0.8
         print(f"{key:<16}{row['preset_updates_per_sample']:>7.3f}"
-              f"{row['end_to_end_samples_per_s']:>12.1f}{bound:>9.1f}"
+              f"{row['env_lowlevel_samples_per_s']:>6.0f}{row['sac_updates_per_s']:>6.1f}"
+              f"{row['end_to_end_samples_per_s']:>12.1f}{row['bound_samples_per_s']:>8.1f}"
               f"{row['ratio_to_bound']:>7.2f}{row['act_ms_per_sample']:>8.2f}"
               f"{row['env_ms_per_sample']:>8.2f}{row['update_ms']:>10.1f}")
     print("replay RAM at full size (MB; with regularize's mixtures): " + "; ".join(

@@ -21,6 +21,7 @@ from mocapkit.errors import UsageError
 from mocapkit.highlevel.trainer import (
     HighLevelData,
     HighLevelTrainConfig,
+    build_integration,
     fit_highlevel,
     resolve_highlevel_config,
 )
@@ -58,4 +59,5 @@ def train_highlevel_stage(config: HighLevelTrainConfig, lowlevel: str | Path | N
     if prior_run is not None:
         record[provenance.PRIOR_CHECKPOINT] = prior_run.checkpoint_sha256
     data = HighLevelData(low.model, None if prior_run is None else prior_run.model, record)
+    build_integration(config, data.prior, config.envs)  # settings the prior cannot take
     return train(fit_highlevel, config, data, out, resume=resume, ctx=ctx)

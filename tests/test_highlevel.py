@@ -266,7 +266,12 @@ def test_regularize_kl_gradient_moves_the_policy_toward_a_fixed_prior():
             replay.add(acted.stored, np.zeros(1, np.float32), np.array([False]),
                        np.array([t == 149]), rng.normal(size=(1, 1)).astype(np.float32),
                        row=acted.row)
-        # each step stored pi_0(. | the latent before it); none at the episode's first step
+            if t == 70:  # the trainer prepares before every burst: up to the open row
+                regularize.prepare(replay)
+                assert regularize.prepared == 71 and not replay.extra["prior_given"][71:].any()
+        regularize.prepare(replay)
+        assert regularize.prepared == replay.written == 151
+        # each step has pi_0(. | the latent before it); none at the episode's first step
         assert not replay.extra["prior_given"][0] and replay.extra["prior_given"][1:150].all()
         with torch.no_grad():
             mixture = prior(torch.from_numpy(replay.latent[9:10])[None])
@@ -556,7 +561,14 @@ def test_provenance_and_usage_errors(antmaze, kitchen, tmp_path):
     assert "--task must be one of" in one_line(bad)
     assert "--task and --samples" in one_line(invoke("train", "highlevel", "--out",
                                                      tmp_path / "f", code=2))
-    for path in "abcdef":
+    unused = invoke(*base, "--task", "antmaze-medium", "--lowlevel", bc, "--prior", prior,
+                    "--integration", "options", "--delta", 0.1, "--out", tmp_path / "g", code=2)
+    assert "delta = 0.1 does not apply to --integration options" in one_line(unused)
+    too_long = invoke(*base, "--task", "antmaze-medium", "--lowlevel", bc, "--prior", prior,
+                      "--integration", "explore", "--context", 64, "--out", tmp_path / "h",
+                      code=2)
+    assert "explore's context must be in [1, 63]" in one_line(too_long)
+    for path in "abcdefgh":
         assert not (tmp_path / path / "config.json").exists()
     run = tmp_path / "run"
     invoke(*base, "--task", "antmaze-medium", "--lowlevel", bc, "--out", run)

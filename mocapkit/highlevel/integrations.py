@@ -13,10 +13,12 @@ table of App. C.6), behind one interface the trainer calls.
   dimensions (the normaliser log pi_0(z) has no gradient and is left out); the context is the
   step's last ``context`` executed latents (none at an episode's first step: no term there);
   delta anneals linearly to 0 over ``anneal`` samples. SAC's entropy term stays; the critic
-  target is SAC's. The prior is frozen and a step's context is known when it is taken, so
-  pi_0(. | z_<t) (its mixture's logits, means and log-stds) is computed once while acting and
-  stored with the step (replay columns ``prior_mixture``, ``prior_given``): an update samples
-  from the stored mixtures instead of running the prior on its whole batch.
+  target is SAC's. The prior is frozen and a step's context is fixed once the step is taken,
+  so pi_0(. | z_<t) (its mixture's logits, means and log-stds) is computed once per stored
+  step, for all the steps taken since the last time in one batch, before every update burst
+  and checkpoint (`Regularize.prepare`), and kept in the replay (columns ``prior_mixture``,
+  ``prior_given``): an update samples from the stored mixtures instead of running the prior
+  on its whole batch.
 * `Options`: the high level picks z_t; the prior continues it at temperature 0 (the most
   likely component's mean) for z_{t+1..t+k-1}, from the last ``context`` executed latents
   ending with z_t (default 1: the option is a function of z_t alone); the low level follows
@@ -40,6 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from mocapkit.errors import UsageError
 from mocapkit.highlevel.replay import Columns, ReplayBuffer
 from mocapkit.models.prior import LatentPrior, TanhGaussianMixture
 
@@ -153,6 +156,13 @@ class Plain:
         """The sampler's extra test for rows (`ReplayBuffer.sample`)."""
         return None
 
+    def prepare(self, replay: ReplayBuffer) -> None:
+        """Fill this integration's replay columns for the steps taken so far (the trainer
+        calls it before every update burst and checkpoint)."""
+
+    def restored(self, replay: ReplayBuffer) -> None:
+        """``replay`` was loaded from a checkpoint (which `prepare` had completed)."""
+
 
 def _base_batch(replay: ReplayBuffer, serial: np.ndarray, history: int, reward: np.ndarray,
                 discount: np.ndarray, reached: np.ndarray) -> dict[str, torch.Tensor]:
@@ -173,7 +183,7 @@ class Explore(Plain):
         seq_len = prior.config.seq_len
         super().__init__(envs, latent_dim, seq_len)
         if not 1 <= context < seq_len:
-            raise ValueError(f"explore's context must be in [1, {seq_len - 1}]")
+            raise UsageError(f"explore's context must be in [1, {seq_len - 1}]")
         self.prior, self.eps, self.anneal, self.rate = prior, eps, anneal, rate
         self.context_length, self.temperature = context, temperature
         self.cap = seq_len - context
@@ -223,13 +233,14 @@ class Regularize(Plain):
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, delta: float,
                  anneal: int, context: int):
-        super().__init__(envs, latent_dim, context)
+        super().__init__(envs, latent_dim, 1)
         if not 1 <= context <= prior.config.seq_len:
-            raise ValueError(f"regularize's context must be in [1, {prior.config.seq_len}]")
+            raise UsageError(f"regularize's context must be in [1, {prior.config.seq_len}]")
         self.prior, self.delta, self.anneal, self.context = prior, delta, anneal, context
         self.components = prior.config.num_components
         self.width = self.components * (1 + 2 * latent_dim)
         self.columns = {"prior_mixture": ((self.width,), np.float32), "prior_given": ((), bool)}
+        self.prepared = 0  # rows below this serial have their prior mixture
 
     def weight(self, samples: int) -> float:
         return linear_anneal(self.delta, samples, self.anneal)
@@ -237,21 +248,31 @@ class Regularize(Plain):
     def figures(self, samples: int) -> dict[str, float]:
         return {"prior_delta": self.weight(samples)}
 
-    def act(self, propose, samples, rng, generator, warmup=False):
-        everyone = np.arange(self.envs)
-        latents = propose(everyone)
-        mixture = np.zeros((self.envs, self.width), np.float32)
-        given = np.zeros(self.envs, bool)
+    def prepare(self, replay: ReplayBuffer) -> None:
+        """pi_0(. | z_<t) of the rows from the last `prepare` up to the oldest row an
+        environment is still acting from (one prior forward per context length)."""
+        open_rows = replay.current[replay.current >= 0]
+        end = int(open_rows.min()) if len(open_rows) else replay.written
+        serial = np.arange(max(self.prepared, replay.written - replay.capacity), end)
+        self.prepared = max(self.prepared, end)
+        if not len(serial):
+            return
+        contexts, counts = replay.contexts(serial, self.context)
+        mixture = np.zeros((len(serial), self.width), np.float32)
         device = next(self.prior.parameters()).device
-        for members, context in self.history.contexts(everyone, self.context):
+        for length in np.unique(counts[counts > 0]):
+            rows = np.flatnonzero(counts == length)
             with torch.inference_mode():
-                last = self.prior(torch.from_numpy(context).to(device))
-                parts = (last.logits[:, -1], last.means[:, -1].flatten(1),
-                         last.log_stds[:, -1].flatten(1))
-                mixture[members] = torch.cat(parts, -1).cpu().numpy()
-            given[members] = True
-        self.history.push(latents)
-        return Acted(latents, latents, row={"prior_mixture": mixture, "prior_given": given})
+                out = self.prior(torch.from_numpy(contexts[rows, :length]).to(device))
+                parts = (out.logits[:, -1], out.means[:, -1].flatten(1),
+                         out.log_stds[:, -1].flatten(1))
+                mixture[rows] = torch.cat(parts, -1).cpu().numpy()
+        position = replay.position(serial)
+        replay.extra["prior_mixture"][position] = mixture
+        replay.extra["prior_given"][position] = counts > 0
+
+    def restored(self, replay: ReplayBuffer) -> None:
+        self.prepared = replay.written
 
     def batch(self, replay, serial, history, gamma, samples, generator):
         out = super().batch(replay, serial, history, gamma, samples, generator)
@@ -277,9 +298,9 @@ class Options(Plain):
                  context: int = 1, temperature: float = 0.0):
         super().__init__(envs, latent_dim, prior.config.seq_len)
         if not 1 <= length <= prior.config.seq_len:
-            raise ValueError(f"the option length must be in [1, {prior.config.seq_len}]")
+            raise UsageError(f"the option length must be in [1, {prior.config.seq_len}]")
         if not 1 <= context <= prior.config.seq_len:
-            raise ValueError(f"options' context must be in [1, {prior.config.seq_len}]")
+            raise UsageError(f"options' context must be in [1, {prior.config.seq_len}]")
         self.prior, self.length, self.context_length = prior, length, context
         self.temperature, self.seq_len = temperature, prior.config.seq_len
         self.critic_extra = length + 1

@@ -218,6 +218,16 @@ class ReplayBuffer:
         stack = np.concatenate([rows[:, ::-1], serial[:, None]], axis=1)
         return self.observation[self.position(stack)].reshape(len(serial), -1)
 
+    def contexts(self, serial: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+        """The latents of each row's last ``length`` steps before it, left-aligned oldest
+        first: (N, length, Z) and how many exist (N,) (0 at an episode's first step; the rest
+        of a row is padding)."""
+        rows, exists = self.back(serial, length)
+        count = exists.sum(1)
+        order = np.clip(count[:, None] - 1 - np.arange(length)[None, :], 0, None)
+        picked = np.take_along_axis(rows, order, axis=1)
+        return self.latent[self.position(picked)], count
+
     def forward(self, serial: np.ndarray, steps: np.ndarray, gamma: float
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """n-step look-ahead from each row for up to ``steps`` (N,) >= 1 steps, stopping at its

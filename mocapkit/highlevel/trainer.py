@@ -91,6 +91,13 @@ INTEGRATION_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
 """Per (task family, integration): App. C.6's table (explore lambda = ``prior_steps``, c, the
 temperature, eps and w; regularize delta, c, w; options k). Options' context 1 and temperature
 0 are this implementation's (the option is then a function of the decision alone)."""
+INTEGRATION_SETTINGS: dict[str, frozenset[str]] = {
+    "none": frozenset(),
+    "explore": frozenset({"context", "prior_steps", "anneal", "explore_eps", "prior_temperature"}),
+    "regularize": frozenset({"context", "delta", "anneal"}),
+    "options": frozenset({"context", "option_length", "prior_temperature"}),
+}
+"""The settings each integration reads (the others must stay None)."""
 ACT_STREAM, REPLAY_STREAM, UPDATE_STREAM, RESET_STREAM = 11, 12, 13, 14
 EVAL_CSV = "eval.csv"
 CURVES = "curves.png"
@@ -158,6 +165,15 @@ class HighLevelTrainConfig(TrainConfig):
                      prior_temperature=optional(at_least(0.0)), history=at_least(1))
         if self.explore_eps is not None and self.explore_eps > 1:
             raise UsageError(f"explore_eps = {self.explore_eps}: must be a probability")
+        used = INTEGRATION_SETTINGS[self.integration]
+        for name in sorted(set().union(*INTEGRATION_SETTINGS.values())):
+            value = getattr(self, name)
+            if name in used and value is None:
+                raise UsageError(f"--integration {self.integration} needs a value for {name}")
+            if name not in used and value is not None:
+                raise UsageError(f"{name} = {value!r} does not apply to --integration "
+                                 f"{self.integration} (it uses "
+                                 f"{', '.join(sorted(used)) or 'none of them'})")
 
     def planned_updates(self) -> int:
         """Gradient steps the schedule makes over ``samples`` (one environment; with E the
@@ -492,6 +508,7 @@ class HighLevelRun:
     def update_burst(self, interval: _Interval) -> None:
         config = self.config
         tick = time.perf_counter()
+        self.integration.prepare(self.replay)
         accept = self.integration.accept(self.replay)
         for _ in range(config.updates):
             raise_if_pending()  # a burst can take seconds
@@ -583,6 +600,7 @@ class HighLevelRun:
         self.last_terms = dict(saved.get("last_terms", {}))
         if "replay" in saved:
             self.replay.load_state_dict(saved["replay"])
+            self.integration.restored(self.replay)
         return latest
 
     def metrics(self) -> dict[str, Any]:
@@ -645,6 +663,7 @@ def _train(state: HighLevelRun, config: HighLevelTrainConfig, run: RunDir) -> di
                     points.pop(0)
                 final = after >= config.samples
                 state.replay.end_all()
+                state.integration.prepare(state.replay)
                 figures = state.evaluate()
                 evals.add({"samples": after, "updates": state.updates, **figures})
                 write_curves(run.path / CURVES, evals.rows, f"{config.task}: "
