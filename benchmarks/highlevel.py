@@ -39,7 +39,8 @@ from mocapkit.highlevel.integrations import INTEGRATIONS
 from mocapkit.highlevel.replay import ReplayBuffer
 from mocapkit.highlevel.sac import SACConfig, SACLearner
 from mocapkit.highlevel.tasks import FrozenLowLevel, make_task
-from mocapkit.highlevel.trainer import PRESETS, HighLevelData, fit_highlevel, highlevel_config
+from mocapkit.highlevel.config import PRESETS, highlevel_config
+from mocapkit.highlevel.trainer import HighLevelData, fit_highlevel
 from mocapkit.models.prior import LatentPrior, offline_prior_config
 from mocapkit.offline.envs import ANTMAZE_ENV, env_kwargs
 from mocapkit.offline.models import BCModelConfig, OfflineBC

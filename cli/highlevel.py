@@ -63,7 +63,7 @@ def train_highlevel(
     Example: mocapkit train highlevel --task antmaze-medium --lowlevel ant/bc --prior ant/prior
     --integration options --samples 1000000 --out runs/options
     """
-    from mocapkit.highlevel.trainer import HighLevelTrainConfig, highlevel_config
+    from mocapkit.highlevel.config import HighLevelTrainConfig, highlevel_config
     from mocapkit.pipelines.highlevel import train_highlevel_stage
     from mocapkit.train.config import replace_config
     from mocapkit.train.run_dir import RunDir

@@ -15,7 +15,8 @@ import torch
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import read_json
-from mocapkit.highlevel.trainer import HighLevelTrainConfig, load_highlevel
+from mocapkit.highlevel.config import HighLevelTrainConfig
+from mocapkit.highlevel.trainer import load_highlevel
 from mocapkit.offline.models import BCTrainConfig
 from mocapkit.offline.training import load_bc
 from mocapkit.rl.lowlevel import LowLevelTrainConfig

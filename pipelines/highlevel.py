@@ -18,13 +18,8 @@ from typing import Any
 
 from mocapkit import provenance
 from mocapkit.errors import UsageError
-from mocapkit.highlevel.trainer import (
-    HighLevelData,
-    HighLevelTrainConfig,
-    build_integration,
-    fit_highlevel,
-    resolve_highlevel_config,
-)
+from mocapkit.highlevel.config import HighLevelTrainConfig, resolve_highlevel_config
+from mocapkit.highlevel.trainer import HighLevelData, build_integration, fit_highlevel
 from mocapkit.offline.evaluate import check_prior_for
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path

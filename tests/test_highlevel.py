@@ -32,7 +32,8 @@ from mocapkit.highlevel.integrations import (
 )
 from mocapkit.highlevel.replay import ReplayBuffer
 from mocapkit.highlevel.sac import SACConfig, SACLearner
-from mocapkit.highlevel.trainer import HighLevelData, fit_highlevel, highlevel_config
+from mocapkit.highlevel.config import highlevel_config
+from mocapkit.highlevel.trainer import HighLevelData, fit_highlevel
 from mocapkit.models.prior import LatentPrior, PriorConfig
 from mocapkit.pipelines.highlevel import train_highlevel_stage
 from mocapkit.runs import load_run
@@ -392,7 +393,7 @@ def test_options_follow_the_prior_expansion_of_each_decision():
 # -- the tasks ------------------------------------------------------------------------------------
 def test_antmaze_and_kitchen_tasks_see_and_reward_what_they_should(antmaze, kitchen):
     from mocapkit.highlevel.tasks import FrozenLowLevel, make_task
-    from mocapkit.highlevel.trainer import resolve_highlevel_config
+    from mocapkit.highlevel.config import resolve_highlevel_config
 
     low = load_run(antmaze[0])
     config = resolve_highlevel_config(highlevel_config("antmaze-medium"), low)

@@ -14,11 +14,7 @@ The schedule counts *samples* (environment steps of all ``envs`` environments to
   (acting, replay sampling, update noise, the prior's samples) restarts from (seed, samples),
   in uninterrupted runs too, so ``--resume`` continues exactly.
 
-Presets (`PRESETS`; App. C.6 and C.4): ``offline`` lr 3e-4, replay 1M, 50 updates per 50
-samples, 5,000 warm-up samples, 1 environment; ``transfer`` lr 1e-4, replay 5M, 50 updates per
-300 samples, 10,000 warm-up samples, 5 environments; ``cpu`` the offline preset with 8 updates
-per 50 samples (a deviation from the paper for CPU budgets: 6x fewer updates per sample).
-Integration settings default per task family (`INTEGRATION_DEFAULTS`, C.6's table).
+Presets and settings: `mocapkit.highlevel.config`.
 
 Run directory (`mocapkit.train.run_dir`): config.json; checkpoints/step_<samples>.pt (only the
 latest is kept; it alone holds the replay) and final.pt (networks, no replay);
@@ -33,11 +29,8 @@ low level and the prior; a resume with other inputs is refused.
 
 from __future__ import annotations
 
-import csv
-import dataclasses
 import math
 import time
-import typing
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,214 +41,24 @@ import torch
 from torch import nn
 
 from mocapkit import provenance as prov
-from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.errors import MocapkitError, UsageError
-from mocapkit.fileio import atomic_path
-from mocapkit.highlevel.integrations import INTEGRATIONS, Explore, Options, Plain, Regularize
+from mocapkit.highlevel.config import HighLevelTrainConfig
+from mocapkit.highlevel.evaluation import CURVES, EVAL_CSV, EvalLog, evaluate, write_curves
+from mocapkit.highlevel.integrations import Explore, Options, Plain, Regularize
 from mocapkit.highlevel.replay import ReplayBuffer
-from mocapkit.highlevel.sac import SACConfig, SACLearner
-from mocapkit.highlevel.tasks import (
-    FrozenLowLevel,
-    VectorTask,
-    check_task_env,
-    make_task,
-    task_family,
-)
+from mocapkit.highlevel.sac import SACLearner
+from mocapkit.highlevel.tasks import FrozenLowLevel, VectorTask, make_task
 from mocapkit.interrupts import raise_if_pending
 from mocapkit.outputs import pause_for_tests
 from mocapkit.progress import Progress
-from mocapkit.train.config import TrainConfig, config_to_dict, replace_config
+from mocapkit.train.config import config_to_dict
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.run_dir import CsvLog, RunDir, load_checkpoint
 from mocapkit.train.sampling import stream_seed
 from mocapkit.train.trainer import TrainedRun, load_trained
 
-PRESETS: dict[str, dict[str, Any]] = {
-    "offline": {"lr": 3e-4, "replay_size": 1_000_000, "update_every": 50, "updates": 50,
-                "warmup_samples": 5_000, "envs": 1},
-    "transfer": {"lr": 1e-4, "replay_size": 5_000_000, "update_every": 300, "updates": 50,
-                 "warmup_samples": 10_000, "envs": 5},
-    "cpu": {"lr": 3e-4, "replay_size": 1_000_000, "update_every": 50, "updates": 8,
-            "warmup_samples": 5_000, "envs": 1},
-}
-INTEGRATION_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
-    ("antmaze", "explore"): {"prior_steps": 16.0, "context": 4, "prior_temperature": 1.0,
-                             "explore_eps": 0.01, "anneal": 0},
-    ("kitchen", "explore"): {"prior_steps": 5.0, "context": 4, "prior_temperature": 0.0,
-                             "explore_eps": 0.01, "anneal": 1_000_000},
-    ("antmaze", "regularize"): {"delta": 0.5, "context": 1, "anneal": 2_000_000},
-    ("kitchen", "regularize"): {"delta": 0.01, "context": 4, "anneal": 500_000},
-    ("antmaze", "options"): {"option_length": 10, "context": 1, "prior_temperature": 0.0},
-    ("kitchen", "options"): {"option_length": 10, "context": 1, "prior_temperature": 0.0},
-}
-"""Per (task family, integration): App. C.6's table (explore lambda = ``prior_steps``, c, the
-temperature, eps and w; regularize delta, c, w; options k). Options' context 1 and temperature
-0 are this implementation's (the option is then a function of the decision alone)."""
-INTEGRATION_SETTINGS: dict[str, frozenset[str]] = {
-    "none": frozenset(),
-    "explore": frozenset({"context", "prior_steps", "anneal", "explore_eps", "prior_temperature"}),
-    "regularize": frozenset({"context", "delta", "anneal"}),
-    "options": frozenset({"context", "option_length", "prior_temperature"}),
-}
-"""The settings each integration reads (the others must stay None)."""
 ACT_STREAM, REPLAY_STREAM, UPDATE_STREAM, RESET_STREAM = 11, 12, 13, 14
-EVAL_CSV = "eval.csv"
-CURVES = "curves.png"
-
-
-@dataclass
-class HighLevelTrainConfig(TrainConfig):
-    """`train highlevel` (see the module docstring). ``samples``, ``warmup_samples``,
-    ``update_every``, ``eval_every`` and ``log_every`` count environment samples; ``steps`` is
-    set to the optimiser updates the schedule makes (not a setting); ``checkpoint_every``,
-    ``val_clips``, ``num_workers``, ``grad_clip`` and ``warmup_steps`` are not used."""
-
-    task: str = "antmaze-medium"  # antmaze-medium | antmaze-large | kitchen | gym:<id>
-    preset: str = "offline"
-    integration: str = "none"
-    samples: int = 1_000_000
-    envs: int = 1
-    replay_size: int = 1_000_000
-    warmup_samples: int = 5_000
-    update_every: int = 50
-    updates: int = 50
-    batch_size: int = 256
-    lr: float = 3e-4
-    warmup_steps: int = 0
-    device: str = "cpu"
-    eval_every: int = 100_000  # samples between evaluations (0: at the end only)
-    eval_episodes: int = 50
-    eval_envs: int = 10  # evaluation environments stepped in lock-step
-    log_every: int = 10_000  # samples between log.csv rows (and one at every evaluation)
-    keep_checkpoints: int = 1
-    max_episode_steps: int | None = None  # cap below the environment's time limit
-    # the integration's settings, resolved from `INTEGRATION_DEFAULTS` (None: not used)
-    context: int | None = None  # c: latents of context
-    option_length: int | None = None  # k
-    prior_steps: float | None = None  # explore's lambda
-    anneal: int | None = None  # w: samples over which eps / delta fall to 0 (0: never)
-    delta: float | None = None
-    explore_eps: float | None = None
-    prior_temperature: float | None = None
-    # inputs, resolved by the pipeline (absolute paths, the environment, the dimensions)
-    lowlevel: str | None = None
-    prior: str | None = None
-    env_id: str | None = None
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    observation_dim: int = 0  # O: features per step
-    history: int = 1  # H: steps stacked as the policy input
-    latent_dim: int = 0  # Z
-    sac: SACConfig = field(default_factory=SACConfig)
-
-    kind: typing.ClassVar[str] = "highlevel"
-    large_work: typing.ClassVar[bool] = False  # small batches and one environment at a time
-
-    def __post_init__(self) -> None:
-        self.steps = max(1, self.planned_updates())
-        super().__post_init__()
-        task_family(self.task)
-        check_fields(self, preset=one_of(*PRESETS), integration=one_of(*INTEGRATIONS),
-                     samples=at_least(1), envs=at_least(1), replay_size=at_least(1),
-                     warmup_samples=at_least(0), update_every=at_least(1),
-                     updates=at_least(0), eval_episodes=at_least(1), eval_envs=at_least(1),
-                     max_episode_steps=optional(at_least(1)), context=optional(at_least(1)),
-                     option_length=optional(at_least(1)), prior_steps=optional(above(0.0)),
-                     anneal=optional(at_least(0)), delta=optional(at_least(0.0)),
-                     explore_eps=optional(at_least(0.0)),
-                     prior_temperature=optional(at_least(0.0)), history=at_least(1))
-        if self.explore_eps is not None and self.explore_eps > 1:
-            raise UsageError(f"explore_eps = {self.explore_eps}: must be a probability")
-        used = INTEGRATION_SETTINGS[self.integration]
-        for name in sorted(set().union(*INTEGRATION_SETTINGS.values())):
-            value = getattr(self, name)
-            if name in used and value is None:
-                raise UsageError(f"--integration {self.integration} needs a value for {name}")
-            if name not in used and value is not None:
-                raise UsageError(f"{name} = {value!r} does not apply to --integration "
-                                 f"{self.integration} (it uses "
-                                 f"{', '.join(sorted(used)) or 'none of them'})")
-
-    def planned_updates(self) -> int:
-        """Gradient steps the schedule makes over ``samples`` (one environment; with E the
-        bursts fall on the lock-steps that cross each multiple of ``update_every``)."""
-        bursts = self.samples // self.update_every - self.warmup_samples // self.update_every
-        return max(0, bursts) * self.updates
-
-    @property
-    def updates_per_sample(self) -> float:
-        """u: gradient steps per sample after the warm-up."""
-        return self.updates / self.update_every
-
-    @property
-    def replay_rows(self) -> int:
-        return min(self.replay_size, self.samples)
-
-    def eval_points(self) -> list[int]:
-        """Samples at which the run evaluates and checkpoints (one environment)."""
-        every = self.eval_every or self.samples
-        return list(range(every, self.samples, every)) + [self.samples]
-
-
-def highlevel_config(task: str, preset: str = "offline", integration: str = "none",
-                     **overrides: Any) -> HighLevelTrainConfig:
-    """``task``'s config for ``preset`` and ``integration``: the preset's settings, the
-    integration's defaults for the task's family, then ``overrides`` (None values ignored)."""
-    if preset not in PRESETS:
-        raise UsageError(f"--preset must be one of {', '.join(PRESETS)}, not {preset!r}")
-    if integration not in INTEGRATIONS:
-        raise UsageError(f"--integration must be one of {', '.join(INTEGRATIONS)}, not "
-                         f"{integration!r}")
-    family = task_family(task)
-    defaults = INTEGRATION_DEFAULTS.get((family, integration), {})
-    if integration != "none" and not defaults:  # gym:<id>: the AntMaze settings
-        defaults = INTEGRATION_DEFAULTS[("antmaze", integration)]
-    base = HighLevelTrainConfig(task=task, preset=preset, integration=integration,
-                                **PRESETS[preset], **defaults)
-    return replace_config(base, **overrides)
-
-
-def resolve_highlevel_config(config: HighLevelTrainConfig, lowlevel: TrainedRun
-                             ) -> HighLevelTrainConfig:
-    """``config`` with its environment (the low level's dataset's evaluation spec,
-    `mocapkit.offline.evaluate.env_spec_of`, unless the config records one already: a resumed
-    run) and dimensions (O, H, Z) for the ``train bc`` run ``lowlevel``; UsageError when the
-    low level is not one of the task's."""
-    from mocapkit.offline.evaluate import env_spec_of
-    from mocapkit.offline.models import OfflineBC
-    from mocapkit.offline.training import open_offline
-
-    family = task_family(config.task)
-    if not isinstance(lowlevel.model, OfflineBC):
-        raise UsageError(f"--lowlevel {lowlevel.run} is not a train bc run")
-    bc = lowlevel.config
-    if bc.env != family:
-        raise UsageError(f"--task {config.task}, but --lowlevel {lowlevel.run} is a {bc.env} "
-                         "policy")
-    env_id, env_kwargs = config.env_id, dict(config.env_kwargs)
-    if env_id is None:
-        if bc.data is None:
-            raise UsageError(f"{lowlevel.run}: no dataset recorded in config.json, so no "
-                             "environment to learn in")
-        env_id, env_kwargs = env_spec_of(open_offline(bc.data))
-    check_task_env(config.task, env_id, env_kwargs)
-    model = bc.model
-    observation_dim = model.observation_dim + (4 if family == "antmaze" else 0)
-    history = 1 if family == "antmaze" else model.history
-    for name, value in (("observation_dim", observation_dim), ("history", history),
-                        ("latent_dim", model.latent_dim)):
-        recorded = getattr(config, name)
-        if recorded not in (0, value) and not (name == "history" and recorded == 1):
-            raise UsageError(f"the run was made for {name} {recorded}; --lowlevel "
-                             f"{lowlevel.run} gives {value}")
-    return dataclasses.replace(config, env_id=env_id, env_kwargs=env_kwargs,
-                               observation_dim=observation_dim, history=history,
-                               latent_dim=model.latent_dim)
-
-
-def replay_bytes(config: HighLevelTrainConfig) -> int:
-    """RAM of the full replay ring of ``config`` (its O and Z resolved)."""
-    return config.replay_rows * ReplayBuffer.bytes_per_row(config.observation_dim,
-                                                           config.latent_dim)
+"""`stream_seed` keys of the random streams restarted at every checkpoint."""
 
 
 @dataclass
@@ -303,111 +106,7 @@ def build_integration(config: HighLevelTrainConfig, prior: nn.Module | None, env
     return Plain(envs, config.latent_dim)
 
 
-# -- evaluation -----------------------------------------------------------------------------------
-def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner,
-             prior: nn.Module | None, device: torch.device) -> dict[str, float]:
-    """``eval_episodes`` episodes with the deterministic policy in the lock-step environments
-    of ``task`` (episode i resets with seed i, in waves of ``task.count``): ``success_rate``
-    (AntMaze: episodes in which ``success`` was ever reported), ``return_mean``, Kitchen
-    ``completed_subtasks_mean`` (at the episode's end), ``episodes``, ``length_mean``."""
-    count, episodes = task.count, config.eval_episodes
-    returns, lengths, successes, completed = [], [], [], []
-    generator = torch.Generator(device).manual_seed(0)  # temperature-0 options draw nothing
-    for first in range(0, episodes, count):
-        wave = np.arange(min(count, episodes - first))
-        task.reset(wave, first + wave)
-        integration = build_integration(config, prior, count, evaluation=True)
-        active = np.zeros(count, bool)
-        active[wave] = True
-        total = np.zeros(count)
-        steps = np.zeros(count, np.int64)
-        success = np.zeros(count, bool)
-        while active.any():
-            raise_if_pending()
-            stacks = torch.as_tensor(task.stacks(), device=device)
 
-            def propose(envs: np.ndarray, stacks: torch.Tensor = stacks) -> np.ndarray:
-                return learner.act(stacks[envs], deterministic=True).cpu().numpy()
-
-            acted = integration.act(propose, 0, np.random.default_rng(0), generator)
-            result = task.step(acted.executed, active)
-            total += np.where(active, result.reward, 0.0)
-            steps += active
-            success |= active & result.success
-            ended = active & (result.terminated | result.truncated)
-            for env in np.flatnonzero(ended):
-                returns.append(total[env])
-                lengths.append(steps[env])
-                successes.append(success[env])
-                completed.append(result.completed[env])
-            active &= ~ended
-    out = {"episodes": float(len(returns)), "return_mean": float(np.mean(returns)),
-           "length_mean": float(np.mean(lengths))}
-    if task.family == "antmaze":
-        out["success_rate"] = float(np.mean(successes))
-    if task.family == "kitchen":
-        out["completed_subtasks_mean"] = float(np.mean(completed))
-    return out
-
-
-class EvalLog:
-    """RUN/eval.csv: one row per evaluation; a resumed run first drops rows past its
-    checkpoint."""
-
-    COLUMNS = ("samples", "updates", "success_rate", "return_mean", "completed_subtasks_mean",
-               "episodes", "length_mean")
-
-    def __init__(self, path: Path, resume_samples: int):
-        self.path = path
-        self.rows: list[dict[str, Any]] = []
-        if path.exists():
-            with open(path, newline="") as handle:
-                self.rows = [r for r in csv.DictReader(handle)
-                             if int(float(r["samples"])) <= resume_samples]
-        self._rewrite()
-
-    def _rewrite(self) -> None:
-        with atomic_path(self.path) as tmp, open(tmp, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, self.columns(), extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(self.rows)
-
-    def columns(self) -> list[str]:
-        present = {key for row in self.rows for key, value in row.items() if value != ""}
-        return [c for c in self.COLUMNS if c in present or c in ("samples", "return_mean")]
-
-    def add(self, row: dict[str, Any]) -> None:
-        self.rows.append(row)
-        self._rewrite()
-
-
-def write_curves(path: Path, rows: list[dict[str, Any]], title: str) -> None:
-    """Evaluation success rate (AntMaze) or completed subtasks (Kitchen) and return against
-    samples, as a PNG (matplotlib's Agg canvas)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    samples = [float(r["samples"]) for r in rows]
-    panels = [(name, label) for name, label in (("success_rate", "success rate"),
-                                                 ("completed_subtasks_mean",
-                                                  "completed subtasks"),
-                                                 ("return_mean", "return"))
-              if rows and str(rows[0].get(name, "")) != ""]
-    figure = Figure(figsize=(4.5 * len(panels), 3.2))
-    FigureCanvasAgg(figure)
-    for index, (name, label) in enumerate(panels):
-        axes = figure.add_subplot(1, len(panels), index + 1)
-        axes.plot(samples, [float(r[name]) for r in rows], marker="o")
-        axes.set_xlabel("samples")
-        axes.set_ylabel(label)
-        axes.grid(alpha=0.3)
-    figure.suptitle(title)
-    figure.tight_layout()
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=100)
-
-
-# -- the training run ------------------------------------------------------------------------------
 class _Interval:
     """What log.csv's next row averages: loss terms, finished training episodes, time."""
 
@@ -562,8 +261,10 @@ class HighLevelRun:
             self.eval_task = build_task(self.config, self.data, envs, self.device)
         self.learner.eval()
         try:
-            self.latest_eval = evaluate(self.config, self.eval_task, self.learner,
-                                        self.data.prior, self.device)
+            self.latest_eval = evaluate(
+                self.config, self.eval_task, self.learner,
+                lambda envs: build_integration(self.config, self.data.prior, envs, True),
+                self.device)
         finally:
             self.learner.train()
         return self.latest_eval

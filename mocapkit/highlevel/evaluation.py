@@ -1,0 +1,129 @@
+"""Evaluation of a high-level policy and what it writes: `evaluate` (the deterministic policy
+over fixed-seed episodes), RUN/eval.csv (`EvalLog`) and RUN/curves.png (`write_curves`)."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mocapkit.fileio import atomic_path
+from mocapkit.highlevel.config import HighLevelTrainConfig
+from mocapkit.highlevel.integrations import Plain
+from mocapkit.highlevel.sac import SACLearner
+from mocapkit.highlevel.tasks import VectorTask
+from mocapkit.interrupts import raise_if_pending
+
+EVAL_CSV = "eval.csv"
+CURVES = "curves.png"
+
+
+def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner,
+             integration: Callable[[int], Plain], device: torch.device) -> dict[str, float]:
+    """``eval_episodes`` episodes with the deterministic policy in the lock-step environments
+    of ``task`` (episode i resets with seed i, in waves of ``task.count``; ``integration(E)``
+    acts without exploration, a fresh one per wave): ``success_rate``
+    (AntMaze: episodes in which ``success`` was ever reported), ``return_mean``, Kitchen
+    ``completed_subtasks_mean`` (at the episode's end), ``episodes``, ``length_mean``."""
+    count, episodes = task.count, config.eval_episodes
+    returns, lengths, successes, completed = [], [], [], []
+    generator = torch.Generator(device).manual_seed(0)  # temperature-0 options draw nothing
+    for first in range(0, episodes, count):
+        wave = np.arange(min(count, episodes - first))
+        task.reset(wave, first + wave)
+        acting = integration(count)
+        active = np.zeros(count, bool)
+        active[wave] = True
+        total = np.zeros(count)
+        steps = np.zeros(count, np.int64)
+        success = np.zeros(count, bool)
+        while active.any():
+            raise_if_pending()
+            stacks = torch.as_tensor(task.stacks(), device=device)
+
+            def propose(envs: np.ndarray, stacks: torch.Tensor = stacks) -> np.ndarray:
+                return learner.act(stacks[envs], deterministic=True).cpu().numpy()
+
+            acted = acting.act(propose, 0, np.random.default_rng(0), generator)
+            result = task.step(acted.executed, active)
+            total += np.where(active, result.reward, 0.0)
+            steps += active
+            success |= active & result.success
+            ended = active & (result.terminated | result.truncated)
+            for env in np.flatnonzero(ended):
+                returns.append(total[env])
+                lengths.append(steps[env])
+                successes.append(success[env])
+                completed.append(result.completed[env])
+            active &= ~ended
+    out = {"episodes": float(len(returns)), "return_mean": float(np.mean(returns)),
+           "length_mean": float(np.mean(lengths))}
+    if task.family == "antmaze":
+        out["success_rate"] = float(np.mean(successes))
+    if task.family == "kitchen":
+        out["completed_subtasks_mean"] = float(np.mean(completed))
+    return out
+
+
+class EvalLog:
+    """RUN/eval.csv: one row per evaluation; a resumed run first drops rows past its
+    checkpoint."""
+
+    COLUMNS = ("samples", "updates", "success_rate", "return_mean", "completed_subtasks_mean",
+               "episodes", "length_mean")
+
+    def __init__(self, path: Path, resume_samples: int):
+        self.path = path
+        self.rows: list[dict[str, Any]] = []
+        if path.exists():
+            with open(path, newline="") as handle:
+                self.rows = [r for r in csv.DictReader(handle)
+                             if int(float(r["samples"])) <= resume_samples]
+        self._rewrite()
+
+    def _rewrite(self) -> None:
+        with atomic_path(self.path) as tmp, open(tmp, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, self.columns(), extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(self.rows)
+
+    def columns(self) -> list[str]:
+        present = {key for row in self.rows for key, value in row.items() if value != ""}
+        return [c for c in self.COLUMNS if c in present or c in ("samples", "return_mean")]
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        self._rewrite()
+
+
+def write_curves(path: Path, rows: list[dict[str, Any]], title: str) -> None:
+    """Evaluation success rate (AntMaze) or completed subtasks (Kitchen) and return against
+    samples, as a PNG (matplotlib's Agg canvas)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    samples = [float(r["samples"]) for r in rows]
+    panels = [(name, label) for name, label in (("success_rate", "success rate"),
+                                                 ("completed_subtasks_mean",
+                                                  "completed subtasks"),
+                                                 ("return_mean", "return"))
+              if rows and str(rows[0].get(name, "")) != ""]
+    figure = Figure(figsize=(4.5 * len(panels), 3.2))
+    FigureCanvasAgg(figure)
+    for index, (name, label) in enumerate(panels):
+        axes = figure.add_subplot(1, len(panels), index + 1)
+        axes.plot(samples, [float(r[name]) for r in rows], marker="o")
+        axes.set_xlabel("samples")
+        axes.set_ylabel(label)
+        axes.grid(alpha=0.3)
+    figure.suptitle(title)
+    figure.tight_layout()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=100)
+
+
+# -- the training run ------------------------------------------------------------------------------
