@@ -13,6 +13,7 @@ from mocapkit.cli import (
     datasets,
     doctor,
     encode,
+    highlevel,
     humanoid,
     lowlevel,
     plot,
@@ -60,6 +61,7 @@ app.add_typer(d4rl.app, name="d4rl")
 app.add_typer(train.app, name="train")
 train.app.command("lowlevel")(lowlevel.train_lowlevel)
 train.app.command("bc")(d4rl.train_bc)
+train.app.command("highlevel")(highlevel.train_highlevel)
 app.command("encode")(encode.encode)
 app.command("sample")(sample.sample)
 app.add_typer(run.app, name="run")

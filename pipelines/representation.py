@@ -270,7 +270,7 @@ def parse_context(spec: str) -> tuple[str, int]:
     """``"CLIP_ID:FRAME"`` -> (clip id, frame)."""
     clip_id, sep, frame = spec.rpartition(":")
     if not sep or not clip_id or not frame.isdigit():
-        raise UsageError(f"--context {spec!r}: expected CLIP_ID:FRAME (e.g. CMU_001_01:300)")
+        raise UsageError(f"--from {spec!r}: expected CLIP_ID:FRAME (e.g. CMU_001_01:300)")
     return clip_id, int(frame)
 
 
@@ -348,10 +348,10 @@ def sample_stage(config: SampleConfig) -> Path:
 
     clip_id, frame = parse_context(config.context)
     if clip_id not in dataset.clip_ids:
-        raise UsageError(f"--context {config.context}: no clip {clip_id} in {dataset.root}")
+        raise UsageError(f"--from {config.context}: no clip {clip_id} in {dataset.root}")
     entry = dataset.manifest.clip(clip_id)
     if not 1 <= frame <= entry.frames:
-        raise UsageError(f"--context {config.context}: FRAME must be 1..{entry.frames}")
+        raise UsageError(f"--from {config.context}: FRAME must be 1..{entry.frames}")
     if abs(entry.dt - vae.config.model.dt) > 1e-9:
         raise ProvenanceError(f"clip {clip_id} has dt {entry.dt} s, VAE {config.vae} "
                               f"{vae.config.model.dt} s")

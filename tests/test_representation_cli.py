@@ -247,7 +247,7 @@ def test_prior_defaults_follow_the_encoder_kind(tmp_path):
 # -- sample -------------------------------------------------------------------------------------
 def test_sample_writes_valid_continuations_with_plausibility(work, prior_run, vae_run, data):
     out = work / "samples"
-    result = invoke("sample", "--prior", prior_run, "--context", "SYN_A:40", "--seconds", "0.3",
+    result = invoke("sample", "--prior", prior_run, "--from", "SYN_A:40", "--seconds", "0.3",
                     "--count", "2", "--out", out)
     assert "SYN_A_from40" in result.output
     samples = Dataset.open(out)
@@ -288,7 +288,7 @@ def test_plot_draws_any_motion_clip(data, tmp_path):
 
 
 def test_sample_is_reproducible_and_can_omit_the_context(work, prior_run):
-    args = ["sample", "--prior", prior_run, "--context", "SYN_B:30", "--seconds", "0.15", "--count",
+    args = ["sample", "--prior", prior_run, "--from", "SYN_B:30", "--seconds", "0.15", "--count",
             "1", "--seed", "3"]
     invoke(*args, "--out", work / "s1")
     invoke(*args, "--out", work / "s2", "--without-context")
@@ -314,7 +314,7 @@ def test_joint_limit_report_counts_out_of_range_hinges():
 
 # -- provenance ---------------------------------------------------------------------------------
 def test_sample_with_latents_of_another_dataset_is_exit_1(work, prior_run, latents, other_data):
-    result = invoke("sample", "--prior", prior_run, "--data", other_data, "--context", "SYN_A:40",
+    result = invoke("sample", "--prior", prior_run, "--data", other_data, "--from", "SYN_A:40",
                     "--seconds", "0.1", "--out", work / "bad1", code=1)
     message = one_line(result)
     assert str(latents.resolve()) in message and str(other_data.resolve()) in message
@@ -324,7 +324,7 @@ def test_sample_with_latents_of_another_dataset_is_exit_1(work, prior_run, laten
 def test_sample_with_a_prior_of_another_vae_is_exit_1(work, prior_run, data):
     other_vae = work / "vae_other"
     invoke("train", "vae", "--data", data, "--out", other_vae, *tiny_vae(steps=2, seed=1))
-    result = invoke("sample", "--prior", prior_run, "--vae", other_vae, "--context", "SYN_A:40",
+    result = invoke("sample", "--prior", prior_run, "--vae", other_vae, "--from", "SYN_A:40",
                     "--seconds", "0.1", "--out", work / "bad2", code=1)
     message = one_line(result)
     assert str(prior_run.resolve()) in message and str(other_vae.resolve()) in message
@@ -333,7 +333,7 @@ def test_sample_with_a_prior_of_another_vae_is_exit_1(work, prior_run, data):
 
 def test_bad_context_is_a_usage_error(work, prior_run):
     for context in ("SYN_A", "NOPE:3", "SYN_A:999"):
-        invoke("sample", "--prior", prior_run, "--context", context, "--seconds", "0.1",
+        invoke("sample", "--prior", prior_run, "--from", context, "--seconds", "0.1",
                "--out", work / "bad3", code=2)
 
 
