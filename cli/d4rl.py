@@ -263,26 +263,40 @@ def _maybe(value: float | None, fmt: str) -> str:
     return "-" if value is None else fmt.format(value)
 
 
-def _run_offline(env: str, source: str, out: Path, stages: str | None, bc_steps: int | None,
-                 prior_steps: int | None, batch_size: int | None, seed: int | None,
-                 device: str | None) -> None:
+def _run_offline(env: str, source: str, out: Path, stages: str | None, **settings) -> None:
     from mocapkit.pipelines import offline
 
-    config = offline.OfflinePipelineConfig(env, source, str(out), bc_steps=bc_steps,
-                                           bc_batch_size=batch_size, prior_steps=prior_steps,
-                                           seed=seed, device=device)
+    seeds = settings.pop("seeds")
+    integrations = settings.pop("integrations")
+    if seeds is not None:
+        try:
+            settings["seeds"] = tuple(int(seed) for seed in seeds.split(","))
+        except ValueError:
+            raise UsageError(f"--seeds {seeds}: give integers separated by commas") from None
+    if integrations is not None:
+        settings["integrations"] = tuple(name.strip() for name in integrations.split(","))
+        unknown = sorted(set(settings["integrations"]) - set(offline.INTEGRATION_ORDER))
+        if unknown:
+            raise UsageError(f"--integrations: unknown {', '.join(unknown)} (choose from "
+                             f"{', '.join(offline.INTEGRATION_ORDER)})")
+    config = offline.OfflinePipelineConfig(
+        env, source, str(out), **{name: value for name, value in settings.items()
+                                  if value is not None})
     outcomes = offline.run(config, parse_stages(stages),
                            log=lambda line: console.print(line, highlight=False, markup=False))
     ran = [o.name for o in outcomes if o.status == "ran"]
     console.print(f"{env} pipeline in {out}: ran {', '.join(ran) or 'nothing'}; "
                   f"{sum(o.status == 'skipped' for o in outcomes)} up to date", highlight=False)
+    if any(o.name == "train_highlevel" and o.status != "not selected" for o in outcomes):
+        console.print(f"-> {out / offline.COMPARE_PNG}", highlight=False)
 
 
 _SOURCE = typer.Argument(..., help="Minari dataset id under $MINARI_DATASETS_PATH or a "
                        "dataset folder.")
 _OUT = typer.Option(..., "--out", "-o", help="Pipeline directory (created; re-runs continue it).")
 _STAGES = typer.Option(None, "--stages", help="Comma-separated subset of import, train_bc, "
-                       "encode, train_prior (default: all).")
+                       "encode, train_prior, train_highlevel (default: the first four; "
+                       "train_highlevel is opt-in).")
 _BC_STEPS = typer.Option(None, "--bc-steps", min=1, help="BC training steps (default 200,000).")
 _PRIOR_STEPS = typer.Option(None, "--prior-steps", min=1, help="Prior training steps (default "
                             "1,000,000).")
@@ -290,34 +304,67 @@ _BATCH = typer.Option(None, "--bc-batch-size", min=1, help="BC batch (default 25
 _SEED = typer.Option(None, "--seed", help="Seed of both trainers (default 0).")
 _DEVICE = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
                        "cuda.")
+_HL_SAMPLES = typer.Option(None, "--highlevel-samples", min=1, help="train_highlevel: "
+                           "environment samples per run (default 100,000).")
+_SEEDS = typer.Option(None, "--seeds", help="train_highlevel: seeds, comma-separated (default "
+                      "0); one run per integration and seed.")
+_HL_PRESET = typer.Option(None, "--highlevel-preset", help="train_highlevel: offline | "
+                          "transfer | cpu (the default; `train highlevel --help`).")
+_INTEGRATIONS = typer.Option(None, "--integrations", help="train_highlevel: comma-separated "
+                             "subset of none, explore, regularize, options (default: all).")
+_HL_EVAL_EVERY = typer.Option(None, "--highlevel-eval-every", min=1, help="train_highlevel: "
+                              "samples between evaluations (default: a tenth of the samples).")
+_HL_EVAL_EPISODES = typer.Option(None, "--highlevel-eval-episodes", min=1, help="train_"
+                                 "highlevel: episodes per evaluation (default 50).")
 
 
 @command(writes=True, reads=True)
 def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
-                bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE) -> None:
-    """AntMaze: import -> train bc (8-d latents) -> encode -> train prior, resumably.
+                bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE,
+                highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
+                highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
+                highlevel_eval_every: int = _HL_EVAL_EVERY,
+                highlevel_eval_episodes: int = _HL_EVAL_EPISODES) -> None:
+    """AntMaze: import -> train bc (8-d latents) -> encode -> train prior, resumably; then,
+    opted into with --stages, train_highlevel: one high-level SAC run per prior integration and
+    seed and OUT/compare.png of them (the paper's Fig. 8 at the chosen scale).
 
     A re-run skips every finished stage whose inputs are unchanged; a killed training stage
-    continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior.
+    continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior,
+    OUT/highlevel/INTEGRATION-seedK, OUT/compare.png.
 
-    Example: mocapkit run antmaze D4RL/antmaze/medium-diverse-v1 --out runs/antmaze
+    Example: mocapkit run antmaze mocapkit/antmaze-medium-diverse-v1 --out runs/antmaze
+    --stages import,train_bc,encode,train_prior,train_highlevel --seeds 0,1
     """
-    _run_offline("antmaze", source, out, stages, bc_steps, prior_steps, bc_batch_size, seed,
-                 device)
+    _run_offline("antmaze", source, out, stages, bc_steps=bc_steps, prior_steps=prior_steps,
+                 bc_batch_size=bc_batch_size, seed=seed, device=device,
+                 highlevel_samples=highlevel_samples, seeds=seeds,
+                 highlevel_preset=highlevel_preset, integrations=integrations,
+                 highlevel_eval_every=highlevel_eval_every,
+                 highlevel_eval_episodes=highlevel_eval_episodes)
 
 
 @command(writes=True, reads=True)
 def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
-                bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE) -> None:
+                bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE,
+                highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
+                highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
+                highlevel_eval_every: int = _HL_EVAL_EVERY,
+                highlevel_eval_episodes: int = _HL_EVAL_EPISODES) -> None:
     """Kitchen: import -> train bc (10-d latents, 4 stacked observations) -> encode -> train
-    prior, resumably.
+    prior, resumably; train_highlevel (opt-in with --stages) as in `run antmaze`.
 
     A re-run skips every finished stage whose inputs are unchanged; a killed training stage
-    continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior.
+    continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior,
+    OUT/highlevel/INTEGRATION-seedK, OUT/compare.png.
 
     Example: mocapkit run kitchen D4RL/kitchen/mixed-v2 --out runs/kitchen
     """
-    _run_offline("kitchen", source, out, stages, bc_steps, prior_steps, bc_batch_size, seed,
-                 device)
+    _run_offline("kitchen", source, out, stages, bc_steps=bc_steps, prior_steps=prior_steps,
+                 bc_batch_size=bc_batch_size, seed=seed, device=device,
+                 highlevel_samples=highlevel_samples, seeds=seeds,
+                 highlevel_preset=highlevel_preset, integrations=integrations,
+                 highlevel_eval_every=highlevel_eval_every,
+                 highlevel_eval_episodes=highlevel_eval_episodes)

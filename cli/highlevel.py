@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from mocapkit.cli.common import command
+from mocapkit.cli.common import command, console
 from mocapkit.cli.train import DEVICE, OUT, RESUME, SEED, THREADS, resolve_run, run_trainer
 from mocapkit.errors import UsageError
 
@@ -87,3 +87,33 @@ def train_highlevel(
         prior_steps=prior_steps, anneal=anneal, delta=delta)
     run_trainer(lambda ctx: train_highlevel_stage(config, lowlevel, prior, run, resume=resumed,
                                                   ctx=ctx), run, config.device)
+
+
+@command(writes=True, reads=True)
+def rollout(
+    run: Path = typer.Argument(..., help="A finished `train highlevel` run."),
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Episodes to roll out (episode "
+                                 "i resets with seed i, as the run's evaluations)."),
+    out: Path = typer.Option(..., "--out", "-o", help="New directory for eval.json and, on "
+                             "AntMaze, paths.png."),
+    max_episode_steps: int = typer.Option(None, "--max-steps", "-T", min=1, help="Steps per "
+                                          "episode at most (default: the run's)."),
+    device: str = DEVICE, threads: int = THREADS,
+) -> None:
+    """Roll a trained high-level policy out with its deterministic latents (through its frozen
+    low level and, for options, its prior) and look at it: eval.json holds success rate,
+    return and length (mean and per episode); on AntMaze paths.png draws the ant's XY paths over
+    the maze with each goal.
+
+    Example: mocapkit rollout runs/options --episodes 20 --out runs/options-rollout
+    """
+    from mocapkit import threads as thread_rule
+    from mocapkit.pipelines.highlevel import rollout_highlevel
+
+    thread_rule.apply(thread_rule.choose_threads(threads or 0, large_work=False))
+    report = rollout_highlevel(run, episodes, out, max_steps=max_episode_steps, device=device)
+    figures = [f"{name} {report[name]:.3g}" for name in
+               ("success_rate", "completed_subtasks_mean", "return_mean", "length_mean")
+               if name in report]
+    console.print(f"{report['integration']}: {episodes} episodes, {', '.join(figures)} -> "
+                  f"{out}", highlight=False)

@@ -52,3 +52,26 @@ def plot(
         raise UsageError(f"mocapkit plot draws motion and AntMaze offline datasets; {dataset} "
                          f"is a {kind} dataset")
     console.print(f"-> {out}", highlight=False)
+
+
+@command()
+def compare(
+    runs: list[Path] = typer.Argument(..., help="`train highlevel` runs (any tasks, "
+                                                "integrations and seeds)."),
+    out: Path = typer.Option(..., "--out", "-o", help="New PNG file."),
+) -> None:
+    """Draw high-level runs side by side: evaluation success rate and return against samples,
+    one line per integration (the mean over its seeds, their range shaded), and print a table
+    of each integration's mean over its last 3 evaluations.
+
+    Example: mocapkit compare runs/none-seed0 runs/options-seed0 runs/options-seed1 --out cmp.png
+    """
+    from mocapkit.plots.compare import format_summary, plot_comparison, read_curve, summary
+
+    if out.exists():
+        raise UsageError(f"--out {out} already exists; choose a new file")
+    curves = [read_curve(run) for run in runs]
+    plot_comparison(curves, out)
+    console.print(format_summary(summary(curves)), highlight=False, markup=False)
+    console.print(f"-> {out}", highlight=False)
+

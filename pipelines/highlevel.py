@@ -18,13 +18,17 @@ from typing import Any
 
 from mocapkit import provenance
 from mocapkit.errors import UsageError
+from mocapkit.fileio import is_occupied, write_json_atomic
 from mocapkit.highlevel.config import HighLevelTrainConfig, resolve_highlevel_config
-from mocapkit.highlevel.trainer import HighLevelData, build_integration, fit_highlevel
+from mocapkit.highlevel.evaluation import evaluate
+from mocapkit.highlevel.tasks import antmaze_map
+from mocapkit.highlevel.trainer import HighLevelData, build_integration, build_task, fit_highlevel
 from mocapkit.offline.evaluate import check_prior_for
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path
+from mocapkit.plots.antmaze import plot_maze_paths
 from mocapkit.runs import load_run
-from mocapkit.train.distributed import DistContext
+from mocapkit.train.distributed import DistContext, resolve_device
 from mocapkit.train.trainer import train
 
 
@@ -56,3 +60,53 @@ def train_highlevel_stage(config: HighLevelTrainConfig, lowlevel: str | Path | N
     data = HighLevelData(low.model, None if prior_run is None else prior_run.model, record)
     build_integration(config, data.prior, config.envs)  # settings the prior cannot take
     return train(fit_highlevel, config, data, out, resume=resume, ctx=ctx)
+
+
+ROLLOUT_JSON = "eval.json"
+ROLLOUT_PATHS = "paths.png"
+
+
+@writes("out")
+def rollout_highlevel(run: str | Path, episodes: int, out: str | Path, *,
+                      max_steps: int | None = None, device: str = "auto") -> dict[str, Any]:
+    """Roll the finished ``train highlevel`` run ``run`` out ``episodes`` times with its
+    deterministic policy (episode i resets with seed i, as its evaluations) into the new folder
+    ``out``: ``eval.json`` (the figures and a record per episode) and, on AntMaze,
+    ``paths.png`` (the ant's XY paths over the maze). Returns eval.json's content."""
+    out = Path(out)
+    if is_occupied(out):
+        raise UsageError(f"--out {out} exists and is not empty: choose another --out")
+    if episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    torch_device = resolve_device(device)
+    high = load_run(run, torch_device, expect="highlevel", flag="RUN ")
+    config = dataclasses.replace(high.config, eval_episodes=episodes,
+                                 max_episode_steps=max_steps or high.config.max_episode_steps)
+    low = load_run(config.lowlevel, torch_device, expect="bc", flag="the run's low level ")
+    prior = None if config.prior is None else load_run(config.prior, torch_device,
+                                                       expect="prior", flag="the run's prior ")
+    data = HighLevelData(low.model, None if prior is None else prior.model)
+    learner = high.model.to(torch_device)
+    task = build_task(config, data, min(config.eval_envs, episodes), torch_device)
+    records: list[dict[str, Any]] = []
+    try:
+        figures = evaluate(config, task, learner,
+                           lambda envs: build_integration(config, data.prior, envs, True),
+                           torch_device, records)
+    finally:
+        task.close()
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"run": str(high.run), "checkpoint_sha256": high.checkpoint_sha256,
+              "task": config.task, "integration": config.integration, "episodes": episodes,
+              "max_steps": config.max_episode_steps, **figures,
+              "per_episode": [{k: v for k, v in r.items() if k not in ("xy", "goal")}
+                              for r in records]}
+    if config.task.startswith("antmaze"):
+        records.sort(key=lambda r: r["episode"])
+        plot_maze_paths(antmaze_map(config.env_id, config.env_kwargs), [r["xy"] for r in records],
+                        [r["goal"] for r in records], out / ROLLOUT_PATHS,
+                        title=f"{high.run.name}: {config.integration}, {episodes} episodes, "
+                              f"success {figures['success_rate']:.0%}")
+        report["paths"] = str(out / ROLLOUT_PATHS)
+    write_json_atomic(out / ROLLOUT_JSON, report)
+    return report

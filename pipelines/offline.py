@@ -7,6 +7,10 @@ command.
     DIR/latents/    encode:      `mocapkit encode --model DIR/bc` (one latent per step)
     DIR/prior/      train_prior: `mocapkit train prior` with the offline prior config
                                  (2 layers x 256, 4 components, seq 64, entropy 0.01)
+    DIR/highlevel/<integration>-seed<k>/
+                    train_highlevel (opt-in): `mocapkit train highlevel` over DIR/bc, one run
+                                 per integration (none, explore, regularize, options) and
+                                 seed; DIR/compare.png (`mocapkit compare` of them all)
     DIR/pipeline.json            what finished, with the key of its inputs (`runner`)
 
 Stage keys hash the settings and the content of the inputs (the Minari data file's sha256, the
@@ -27,9 +31,16 @@ from typing import Any, Callable, Sequence
 from mocapkit import provenance as prov
 from mocapkit.errors import UsageError
 from mocapkit.fileio import sha256_file
+from mocapkit.highlevel.config import (
+    HighLevelTrainConfig,
+    highlevel_config,
+    resolve_highlevel_config,
+)
+from mocapkit.highlevel.tasks import antmaze_task
 from mocapkit.offline.models import BCTrainConfig, bc_config, resolve_bc_config
 from mocapkit.offline.training import check_env, fit_bc, open_offline
 from mocapkit.outputs import writes
+from mocapkit.pipelines.highlevel import train_highlevel_stage
 from mocapkit.pipelines.representation import (
     default_prior_config,
     encode_stage,
@@ -43,6 +54,13 @@ from mocapkit.pipelines.runner import (
     run_stages,
     with_path,
 )
+from mocapkit.plots.compare import (
+    INTEGRATION_ORDER,
+    format_summary,
+    plot_comparison,
+    read_curve,
+    summary,
+)
 from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import manifest_sha256
@@ -50,6 +68,10 @@ from mocapkit.train.config import PriorTrainConfig, config_to_dict, replace_conf
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.run_dir import RunDir
 from mocapkit.train.trainer import train
+
+DEFAULT_STAGES = ("import", "train_bc", "encode", "train_prior")
+"""What runs without ``--stages`` (train_highlevel is opt-in)."""
+COMPARE_PNG = "compare.png"
 
 
 @dataclass
@@ -66,6 +88,13 @@ class OfflinePipelineConfig:
     seed: int | None = None
     device: str | None = None
     val_clips: str | None = None
+    # train_highlevel: one run per integration and seed
+    highlevel_samples: int = 100_000
+    seeds: tuple[int, ...] = (0,)
+    highlevel_preset: str = "cpu"
+    integrations: tuple[str, ...] = INTEGRATION_ORDER
+    highlevel_eval_every: int | None = None  # None: a tenth of highlevel_samples
+    highlevel_eval_episodes: int | None = None  # None: the preset's (50)
 
     def bc_config(self) -> BCTrainConfig:
         """`train bc`'s defaults for the environment (App. C.6) with these overrides."""
@@ -78,9 +107,26 @@ class OfflinePipelineConfig:
                               batch_size=self.prior_batch_size, seed=self.seed,
                               device=self.device, val_clips=self.val_clips)
 
+    def highlevel_configs(self, data: Path) -> dict[Path, HighLevelTrainConfig]:
+        """The high-level runs of train_highlevel (by their directory) for the imported
+        dataset ``data`` (AntMaze: its maze's task)."""
+        from mocapkit.offline.evaluate import env_spec_of
 
-def stages(config: OfflinePipelineConfig) -> list[Stage]:
-    """The four stages of ``config`` for `runner.run_stages`."""
+        task = "kitchen" if self.env == "kitchen" else \
+            antmaze_task(*env_spec_of(open_offline(data)))
+        eval_every = self.highlevel_eval_every if self.highlevel_eval_every is not None else \
+            max(1, self.highlevel_samples // 10)
+        root = Path(self.out) / "highlevel"
+        return {root / f"{integration}-seed{seed}": highlevel_config(
+                    task, self.highlevel_preset, integration, samples=self.highlevel_samples,
+                    seed=seed, eval_every=eval_every, eval_episodes=self.highlevel_eval_episodes,
+                    device=self.device)
+                for integration in self.integrations for seed in self.seeds}
+
+
+def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) -> list[Stage]:
+    """The stages of ``config`` for `runner.run_stages` (`DEFAULT_STAGES`, then
+    train_highlevel)."""
     out = Path(config.out)
     data, bc, latents, prior = out / "data", out / "bc", out / "latents", out / "prior"
 
@@ -137,15 +183,47 @@ def stages(config: OfflinePipelineConfig) -> list[Stage]:
         train_prior_stage(latents, prior, train_config, resume=resume)
         return {"run": str(prior)}
 
+    def highlevel_key() -> dict:
+        return {"runs": {path.name: config_to_dict(run_config) for path, run_config in
+                         config.highlevel_configs(data).items()},
+                "lowlevel": sha256_file(RunDir(bc).final_checkpoint),
+                "prior": sha256_file(RunDir(prior).final_checkpoint)}
+
+    def run_highlevel() -> dict[str, str]:
+        low = load_run(bc, expect="bc", flag="DIR/bc ")
+        lowlevel_sha256 = low.checkpoint_sha256
+        runs = config.highlevel_configs(data)
+        for path, run_config in runs.items():
+            prior_path = None if run_config.integration == "none" else prior
+
+            def resolve(given: HighLevelTrainConfig, prior_path=prior_path
+                        ) -> HighLevelTrainConfig:
+                return dataclasses.replace(
+                    resolve_highlevel_config(given, low), lowlevel=str(bc.resolve()),
+                    prior=None if prior_path is None else str(prior_path.resolve()))
+
+            resume = resumable_run(path, run_config, lowlevel_sha256, resolve=resolve,
+                                   data_key=prov.ENCODER_CHECKPOINT)
+            log(f"[train_highlevel] {path.name}: {'continuing' if resume else 'training'}")
+            train_highlevel_stage(run_config, bc, prior_path, path, resume=resume)
+        curves = [read_curve(path) for path in runs]
+        remove_output(out / COMPARE_PNG)
+        plot_comparison(curves, out / COMPARE_PNG)
+        log(format_summary(summary(curves)))
+        return {"compare": str(out / COMPARE_PNG), **{path.name: str(path) for path in runs}}
+
     return [Stage("import", import_key, run_import), Stage("train_bc", bc_key, run_bc),
-            Stage("encode", encode_key, run_encode), Stage("train_prior", prior_key, run_prior)]
+            Stage("encode", encode_key, run_encode), Stage("train_prior", prior_key, run_prior),
+            Stage("train_highlevel", highlevel_key, run_highlevel)]
 
 
 @writes("config.out")
 def run(config: OfflinePipelineConfig, selected: Sequence[str] | None = None,
         log: Callable[[str], None] = print) -> list[StageOutcome]:
-    """Run (or continue) the pipeline in ``config.out``; ``selected`` limits it to some stages."""
-    return run_stages(Path(config.out), stages(config), selected, log=log)
+    """Run (or continue) the pipeline in ``config.out``: the ``selected`` stages (default:
+    `DEFAULT_STAGES`)."""
+    return run_stages(Path(config.out), stages(config, log), selected or DEFAULT_STAGES,
+                      log=log)
 
 
 # -- the stages as commands ----------------------------------------------------------------------

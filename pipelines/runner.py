@@ -114,5 +114,5 @@ def _continues(run: RunDir, config: Any, data_sha256: str, data_key: str) -> boo
     except UsageError:
         return False
     state = load_checkpoint(latest)
-    return int(state["step"]) <= config.steps and \
+    return int(state["step"]) <= config.final_step() and \
         state.get("provenance", {}).get(data_key) == data_sha256

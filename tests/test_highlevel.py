@@ -6,6 +6,7 @@ runs made from random-policy Minari data."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -38,7 +39,7 @@ from mocapkit.runs import load_run
 from mocapkit.train.run_dir import load_checkpoint
 from mocapkit.train.trainer import train
 
-from cli_helpers import invoke, one_line, read_log
+from cli_helpers import assert_picture, invoke, one_line, read_log
 from conftest import REPO, collect_and_import
 
 ANTMAZE = "AntMaze_Medium_Diverse_GR-v4"
@@ -578,6 +579,86 @@ def test_provenance_and_usage_errors(antmaze, kitchen, tmp_path):
     assert "different settings ['samples'" in one_line(changed)
     exists = invoke(*base, "--task", "antmaze-medium", "--lowlevel", bc, "--out", run, code=2)
     assert "exists and is not empty" in one_line(exists)
+
+
+# -- rollout and compare (issue 17) -----------------------------------------------------------
+def test_rollout_replays_the_final_evaluation_and_draws_the_paths(antmaze, tmp_path):
+    bc, prior = antmaze
+    run = tmp_path / "options"
+    train_highlevel_stage(small("antmaze-medium", "options"), bc, prior, run)
+    out = tmp_path / "rollout"
+    result = invoke("rollout", run, "--episodes", 2, "--out", out, "--device", "cpu")
+    assert "options: 2 episodes" in one_line(result)
+    report = json.loads((out / "eval.json").read_text())
+    last = read_csv(run / "eval.csv")[-1]  # the same episodes, seeds and policy as the run's
+    assert report["return_mean"] == pytest.approx(float(last["return_mean"]), rel=1e-12)
+    assert report["success_rate"] == float(last["success_rate"])
+    assert report["checkpoint_sha256"] == load_run(run).checkpoint_sha256
+    episodes = report["per_episode"]
+    assert [e["episode"] for e in episodes] == [0, 1] and {e["steps"] for e in episodes} == {25}
+    assert np.mean([e["return"] for e in episodes]) == pytest.approx(report["return_mean"])
+    assert_picture(out / "paths.png")
+    # a shorter cap: 10 steps per episode, 11 points per path (the start included)
+    records: list = []
+    from mocapkit.highlevel.evaluation import evaluate
+    from mocapkit.highlevel.trainer import build_integration, build_task
+
+    trained = load_run(run)
+    config = dataclasses.replace(trained.config, eval_episodes=1, max_episode_steps=10)
+    data = HighLevelData(load_run(bc).model, load_run(prior).model)
+    task = build_task(config, data, 1, torch.device("cpu"))
+    try:
+        evaluate(config, task, trained.model,
+                 lambda envs: build_integration(config, data.prior, envs, True),
+                 torch.device("cpu"), records)
+    finally:
+        task.close()
+    (record,) = records
+    assert record["xy"].shape == (11, 2) and record["steps"] == 10
+    steps = np.linalg.norm(np.diff(record["xy"], axis=0), axis=1)
+    assert 0 < steps.max() < 0.5  # the ant moves, by less than 0.5 m per 0.05 s step
+    assert np.linalg.norm(record["goal"]) > 0 and np.all(np.abs(record["goal"]) < 20)
+    assert "exists and is not empty" in one_line(
+        invoke("rollout", run, "--episodes", 1, "--out", out, code=2))
+
+
+def test_compare_groups_runs_by_integration_and_summarises_the_last_evaluations(tmp_path):
+    from mocapkit.plots.compare import format_summary, read_curve, summary
+    from mocapkit.train.run_dir import RunDir
+
+    runs = []
+    for integration, seed, returns in (("options", 0, [-9, -8, -6, -5]),
+                                       ("none", 0, [-9, -9, -9, -8]),
+                                       ("options", 1, [-9, -7, -7, -4]),
+                                       ("none", 1, [-9, -9, -8, -9])):
+        run = tmp_path / f"{integration}-{seed}"
+        config = highlevel_config("antmaze-medium", "cpu", integration, seed=seed)
+        RunDir(run).write_config(config)
+        with open(run / "eval.csv", "w") as handle:
+            handle.write("samples,updates,success_rate,return_mean,episodes,length_mean\n")
+            for k, value in enumerate(returns):
+                handle.write(f"{(k + 1) * 1000},{k * 10},{0.5 if value > -6 else 0.0},"
+                             f"{value},10.0,1000.0\n")
+        runs.append(run)
+    rows = summary([read_curve(run) for run in runs])
+    assert [r["integration"] for r in rows] == ["none", "options"]  # the paper's order
+    none, options = rows
+    assert none["seeds"] == [0, 1] and none["samples"] == 4000
+    assert none["return_last3_per_seed"] == [pytest.approx(-26 / 3), pytest.approx(-26 / 3)]
+    assert options["return_last3"] == pytest.approx((-19 / 3 + -18 / 3) / 2)
+    assert options["score_name"] == "success_rate"
+    assert options["score_last3"] == pytest.approx((0.5 / 3 + 0.5 / 3) / 2)
+    table = format_summary(rows)
+    assert table.splitlines()[2].split()[:2] == ["options", "0,1"]
+    out = tmp_path / "compare.png"
+    result = one_line(invoke("compare", *runs, "--out", out))
+    assert "options" in result and "-6.2" in result  # the table: options' mean last-3 return
+    assert_picture(out)
+    assert "already exists" in one_line(invoke("compare", *runs, "--out", out, code=2))
+    fresh = tmp_path / "fresh"
+    RunDir(fresh).write_config(highlevel_config("antmaze-medium"))
+    assert "no evaluations yet" in one_line(invoke("compare", fresh, "--out", tmp_path / "x.png",
+                                                   code=1))
 
 
 # -- SAC itself -----------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ datasets collected with the real gymnasium-robotics envs into real Minari datase
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 from pathlib import Path
@@ -350,3 +351,85 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
         assert gone.count("up to date, skipped") == 4
     finally:
         (tmp_path / "moved").rename(folder)
+
+
+# -- the opt-in train_highlevel stage (issue 17) --------------------------------------------------
+HIGHLEVEL_STAGE = ("--highlevel-samples", 40, "--seeds", "0,1", "--integrations", "none,options",
+                   "--highlevel-eval-every", 20, "--highlevel-eval-episodes", 2)
+
+
+@pytest.mark.slow
+def test_run_antmaze_train_highlevel_stage_compares_integrations_and_resumes(
+        minari_root, antmaze, tmp_path):
+    from test_reliability import paused, start, wait_for
+
+    pretrain = ["pipe/antmaze-random-v0", "--bc-steps", 10, "--bc-batch-size", 16,
+                "--prior-steps", 2, "--device", "cpu"]
+    whole = tmp_path / "whole"
+    first = one_line(invoke("run", "antmaze", *pretrain, "--out", whole, *HIGHLEVEL_STAGE,
+                            "--stages", "import,train_bc,encode,train_prior,train_highlevel"))
+    assert "[train_highlevel] running" in first and "compare.png" in first
+    names = ["none-seed0", "none-seed1", "options-seed0", "options-seed1"]
+    assert sorted(p.name for p in (whole / "highlevel").iterdir()) == names
+    for name in names:
+        run = whole / "highlevel" / name
+        config = json.loads((run / "config.json").read_text())
+        integration, seed = name.split("-seed")
+        assert (config["integration"], config["seed"], config["preset"], config["samples"],
+                config["task"]) == (integration, int(seed), "cpu", 40, "antmaze-medium")
+        assert config["prior"] == (None if integration == "none" else
+                                   str((whole / "prior").resolve()))
+        with open(run / "eval.csv", newline="") as handle:
+            assert [r["samples"] for r in csv.DictReader(handle)] == ["20", "40"]
+    assert_picture(whole / "compare.png")
+    table = first[first.index("integration seeds samples"):]
+    assert "none 0,1 40" in table and "options 0,1 40" in table
+    state = json.loads((whole / "pipeline.json").read_text())["stages"]
+    assert set(state["train_highlevel"]["outputs"]) == {"compare", *names}
+    # the default stays the four pretraining stages; a re-run of all five skips them all
+    default = one_line(invoke("run", "antmaze", *pretrain, "--out", whole, *HIGHLEVEL_STAGE))
+    assert default.count("up to date, skipped") == 4 and "train_highlevel" not in default
+    again = one_line(invoke("run", "antmaze", *pretrain, "--out", whole, *HIGHLEVEL_STAGE,
+                            "--stages", "train_highlevel"))
+    assert "[train_highlevel] up to date, skipped" in again
+
+    # killed after the first run's first checkpoint, the stage continues that run exactly
+    killed = tmp_path / "killed"
+    invoke("run", "antmaze", *pretrain, "--out", killed)
+    env, marker = paused(tmp_path, "highlevel-checkpointed")
+    process = start("run", "antmaze", *pretrain, "--out", killed, *HIGHLEVEL_STAGE, "--stages",
+                    "train_highlevel", env=env)
+    wait_for(lambda: marker.exists() or process.poll() is not None, what="a checkpoint")
+    process.kill()
+    assert process.wait() != 0, process.stderr.read()
+    resumed = one_line(invoke("run", "antmaze", *pretrain, "--out", killed, *HIGHLEVEL_STAGE,
+                              "--stages", "train_highlevel"))
+    assert "none-seed0: continuing" in resumed and "options-seed1: training" in resumed, resumed
+    for name in names:
+        assert (killed / "highlevel" / name / "eval.csv").read_text() == \
+            (whole / "highlevel" / name / "eval.csv").read_text(), name
+    assert "unknown" in one_line(invoke("run", "antmaze", *pretrain, "--out", killed,
+                                        "--integrations", "none,bogus", code=2))
+    assert "integers" in one_line(invoke("run", "antmaze", *pretrain, "--out", killed,
+                                         "--seeds", "0,x", code=2))
+
+
+@pytest.mark.slow
+def test_run_kitchen_train_highlevel_stage(minari_root, kitchen, tmp_path):
+    out = tmp_path / "kitchen"
+    result = one_line(invoke("run", "kitchen", "pipe/kitchen-random-v0", "--out", out,
+                             "--bc-steps", 4, "--bc-batch-size", 8, "--prior-steps", 2,
+                             "--device", "cpu", "--stages",
+                             "import,train_bc,encode,train_prior,train_highlevel",
+                             "--highlevel-samples", 20, "--integrations", "regularize",
+                             "--highlevel-eval-episodes", 1))
+    run = out / "highlevel" / "regularize-seed0"
+    config = json.loads((run / "config.json").read_text())
+    assert (config["task"], config["integration"], config["context"], config["delta"]) == \
+        ("kitchen", "regularize", 4, 0.01)
+    with open(run / "eval.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [r["samples"] for r in rows] == [str(2 * k) for k in range(1, 11)]
+    assert rows[-1]["completed_subtasks_mean"] == "0.0"
+    assert "regularize 0 20" in result
+    assert_picture(out / "compare.png")

@@ -125,6 +125,10 @@ class HighLevelTrainConfig(TrainConfig):
                                  f"{self.integration} (it uses "
                                  f"{', '.join(sorted(used)) or 'none of them'})")
 
+    def final_step(self) -> int:
+        """Checkpoints count environment samples."""
+        return self.samples
+
     def planned_updates(self) -> int:
         """Gradient steps the schedule makes over ``samples`` (one environment; with E the
         bursts fall on the lock-steps that cross each multiple of ``update_every``)."""

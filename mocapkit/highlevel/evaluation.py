@@ -15,6 +15,8 @@ from mocapkit.fileio import atomic_path
 from mocapkit.highlevel.config import HighLevelTrainConfig
 from mocapkit.highlevel.integrations import Plain
 from mocapkit.highlevel.sac import SACLearner
+from mocapkit.highlevel.tasks import ANTMAZE_GOAL as GOAL
+from mocapkit.highlevel.tasks import ANTMAZE_XY as XY
 from mocapkit.highlevel.tasks import VectorTask
 from mocapkit.interrupts import raise_if_pending
 
@@ -23,14 +25,19 @@ CURVES = "curves.png"
 
 
 def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner,
-             integration: Callable[[int], Plain], device: torch.device) -> dict[str, float]:
+             integration: Callable[[int], Plain], device: torch.device,
+             records: list[dict[str, Any]] | None = None) -> dict[str, float]:
     """``eval_episodes`` episodes with the deterministic policy in the lock-step environments
     of ``task`` (episode i resets with seed i, in waves of ``task.count``; ``integration(E)``
     acts without exploration, a fresh one per wave): ``success_rate``
     (AntMaze: episodes in which ``success`` was ever reported), ``return_mean``, Kitchen
-    ``completed_subtasks_mean`` (at the episode's end), ``episodes``, ``length_mean``."""
+    ``completed_subtasks_mean`` (at the episode's end), ``episodes``, ``length_mean``.
+    ``records``, when given, receives one dict per episode (``episode``, ``return``,
+    ``steps``, ``success`` / ``completed_subtasks``; AntMaze: ``xy`` (T + 1, 2) the ant's path
+    and ``goal`` (2,))."""
     count, episodes = task.count, config.eval_episodes
     returns, lengths, successes, completed = [], [], [], []
+    paths: dict[int, list[np.ndarray]] = {}
     generator = torch.Generator(device).manual_seed(0)  # temperature-0 options draw nothing
     for first in range(0, episodes, count):
         wave = np.arange(min(count, episodes - first))
@@ -41,6 +48,8 @@ def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner
         total = np.zeros(count)
         steps = np.zeros(count, np.int64)
         success = np.zeros(count, bool)
+        if records is not None and task.family == "antmaze":
+            paths = {int(env): [task.stack[env, -1, XY]] for env in wave}
         while active.any():
             raise_if_pending()
             stacks = torch.as_tensor(task.stacks(), device=device)
@@ -53,12 +62,24 @@ def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner
             total += np.where(active, result.reward, 0.0)
             steps += active
             success |= active & result.success
+            for env in paths:
+                if active[env]:
+                    paths[env].append(result.observation[env, XY])
             ended = active & (result.terminated | result.truncated)
             for env in np.flatnonzero(ended):
                 returns.append(total[env])
                 lengths.append(steps[env])
                 successes.append(success[env])
                 completed.append(result.completed[env])
+                if records is not None:
+                    record = {"episode": int(first + env), "return": float(total[env]),
+                              "steps": int(steps[env])}
+                    if task.family == "antmaze":
+                        record.update(success=bool(success[env]), xy=np.stack(paths[env]),
+                                      goal=result.observation[env, GOAL].copy())
+                    if task.family == "kitchen":
+                        record["completed_subtasks"] = int(result.completed[env])
+                    records.append(record)
             active &= ~ended
     out = {"episodes": float(len(returns)), "return_mean": float(np.mean(returns)),
            "length_mean": float(np.mean(lengths))}

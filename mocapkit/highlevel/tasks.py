@@ -41,6 +41,8 @@ GYM_PREFIX = "gym:"
 MAZE_SHAPES = {"antmaze-medium": (8, 8), "antmaze-large": (9, 12)}
 """Rows x columns of each task's maze (gymnasium-robotics' medium and large maps)."""
 MAZE_CELL = 4.0  # m: AntMaze's maze_size_scaling
+ANTMAZE_XY, ANTMAZE_GOAL = slice(27, 29), slice(29, 31)
+"""Where `AntMazeTask.features` holds the ant's XY and the goal."""
 
 
 def task_family(task: str) -> str:
@@ -50,6 +52,39 @@ def task_family(task: str) -> str:
     if task not in TASKS:
         raise UsageError(f"--task must be one of {', '.join(TASKS)}, not {task!r}")
     return "kitchen" if task == "kitchen" else "antmaze"
+
+
+def maze_shape(env_id: str, env_kwargs: dict[str, Any]) -> tuple[int, int] | None:
+    """Rows x columns of an AntMaze environment's maze (None when neither its ``maze_map`` nor
+    its id tell)."""
+    maze = env_kwargs.get("maze_map")
+    if maze is not None:
+        return len(maze), len(maze[0])
+    parts = env_id.split("_")
+    return {"Medium": MAZE_SHAPES["antmaze-medium"],
+            "Large": MAZE_SHAPES["antmaze-large"]}.get(parts[1] if len(parts) > 1 else "")
+
+
+def antmaze_task(env_id: str, env_kwargs: dict[str, Any]) -> str:
+    """The `train highlevel` task of an AntMaze environment, by its maze's shape."""
+    shape = maze_shape(env_id, env_kwargs)
+    for task, task_shape in MAZE_SHAPES.items():
+        if shape == task_shape:
+            return task
+    raise UsageError(f"{env_id}: a {shape} maze has no high-level task (antmaze-medium is "
+                     f"{MAZE_SHAPES['antmaze-medium']}, antmaze-large "
+                     f"{MAZE_SHAPES['antmaze-large']})")
+
+
+def antmaze_map(env_id: str, env_kwargs: dict[str, Any]) -> list:
+    """The maze map an AntMaze environment is built with: ``env_kwargs``' ``maze_map``, else the
+    one ``env_id`` is registered with."""
+    if env_kwargs.get("maze_map") is not None:
+        return env_kwargs["maze_map"]
+    import gymnasium
+    import gymnasium_robotics  # noqa: F401  (registers the AntMaze ids)
+
+    return gymnasium.spec(env_id).kwargs["maze_map"]
 
 
 def check_task_env(task: str, env_id: str, env_kwargs: dict[str, Any]) -> None:
@@ -62,12 +97,7 @@ def check_task_env(task: str, env_id: str, env_kwargs: dict[str, Any]) -> None:
         raise UsageError(f"--task {task}, but the low level was trained on {found} data "
                          f"({env_id})")
     if family == "antmaze":
-        maze = env_kwargs.get("maze_map")
-        if maze is not None:
-            shape = (len(maze), len(maze[0]))
-        else:
-            shape = {"Medium": MAZE_SHAPES["antmaze-medium"],
-                     "Large": MAZE_SHAPES["antmaze-large"]}.get(env_id.split("_")[1])
+        shape = maze_shape(env_id, env_kwargs)
         if shape != MAZE_SHAPES[task]:
             raise UsageError(f"--task {task} needs a {MAZE_SHAPES[task][0]} x "
                              f"{MAZE_SHAPES[task][1]} maze; the low level's data is from "

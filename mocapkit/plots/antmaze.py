@@ -35,20 +35,33 @@ def plot_antmaze_dataset(dataset: Dataset | str | Path, out_png: str | Path,
     """Draw the maze (walls, the evaluation start R and goal G when recorded) and every
     episode's path (``achieved_goal``, one colour per episode, a dot at its start, a cross at
     its goal) into ``out_png``; returns the path."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.collections import LineCollection
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Rectangle
-
     if not isinstance(dataset, Dataset):
         dataset = Dataset.open(dataset)
     maze_map, eval_map = antmaze_maps(dataset)
-    grid = MazeGrid(maze_map)
     paths, goals, reached = [], [], 0
     for clip in dataset.iter_clips(["achieved_goal", "desired_goal", "infos.success"]):
         paths.append(np.asarray(clip.arrays["achieved_goal"], dtype=np.float64))
         goals.append(np.asarray(clip.arrays["desired_goal"][0], dtype=np.float64))
         reached += bool(np.any(clip.arrays["infos.success"][1:]))
+    source = dataset.manifest.config.get("minari_dataset_id", dataset.root.name)
+    steps = sum(len(p) - 1 for p in paths)
+    return plot_maze_paths(maze_map, paths, goals, out_png, eval_map=eval_map, dpi=dpi,
+                           title=f"{source}: {len(paths)} episodes, {steps:,} steps, {reached} "
+                                 "reached their goal")
+
+
+def plot_maze_paths(maze_map: list, paths: list[np.ndarray], goals: list[np.ndarray],
+                    out_png: str | Path, eval_map: list | None = None, title: str = "",
+                    dpi: int = 120) -> Path:
+    """The maze of ``maze_map`` (walls; the start R and goal G of ``eval_map``) with XY
+    ``paths`` ((T, 2) m each, one colour per path, a dot at its start) and their ``goals`` (a
+    cross each) into ``out_png``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+
+    grid = MazeGrid(maze_map)
     width, height = grid.width * grid.cell_size, grid.height * grid.cell_size
     figure = Figure(figsize=(min(12.0, 0.6 * grid.width + 2), min(10.0, 0.6 * grid.height + 1.5)))
     FigureCanvasAgg(figure)
@@ -80,10 +93,7 @@ def plot_antmaze_dataset(dataset: Dataset | str | Path, out_png: str | Path,
     axes.set_aspect("equal")
     axes.set_xlabel("x (m)")
     axes.set_ylabel("y (m)")
-    source = dataset.manifest.config.get("minari_dataset_id", dataset.root.name)
-    steps = sum(len(p) - 1 for p in paths)
-    axes.set_title(f"{source}: {len(paths)} episodes, {steps:,} steps, {reached} reached their "
-                   "goal", fontsize=10)
+    axes.set_title(title, fontsize=10)
     axes.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     figure.tight_layout()
     out_png = Path(out_png)

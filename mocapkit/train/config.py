@@ -52,6 +52,10 @@ class TrainConfig:
     draws_own_curves: typing.ClassVar[bool] = False
     """The trainer writes RUN/curves.png itself (else `train` draws it from log.csv)."""
 
+    def final_step(self) -> int:
+        """The ``step`` a finished run's checkpoint records."""
+        return self.steps
+
     def __post_init__(self) -> None:
         check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),
                      warmup_steps=at_least(0), grad_clip=optional(above(0.0)),
