@@ -103,8 +103,9 @@ def rollout_highlevel(run: str | Path, episodes: int, out: str | Path, *,
                               for r in records]}
     if config.task.startswith("antmaze"):
         records.sort(key=lambda r: r["episode"])
-        plot_maze_paths(antmaze_map(config.env_id, config.env_kwargs), [r["xy"] for r in records],
-                        [r["goal"] for r in records], out / ROLLOUT_PATHS,
+        maze_map = antmaze_map(config.env_id, config.env_kwargs)
+        plot_maze_paths(maze_map, [r["xy"] for r in records], [r["goal"] for r in records],
+                        out / ROLLOUT_PATHS, eval_map=maze_map,
                         title=f"{high.run.name}: {config.integration}, {episodes} episodes, "
                               f"success {figures['success_rate']:.0%}")
         report["paths"] = str(out / ROLLOUT_PATHS)

@@ -72,7 +72,8 @@ def plot_maze_paths(maze_map: list, paths: list[np.ndarray], goals: list[np.ndar
         axes.add_patch(Rectangle((x - half, y - half), grid.cell_size, grid.cell_size,
                                  color="#9a7b5f", linewidth=0))
     colours = _episode_colours(len(paths))
-    axes.add_collection(LineCollection(paths, colors=colours, linewidths=0.6, alpha=0.7))
+    axes.add_collection(LineCollection(paths, colors=colours, alpha=0.7,
+                                       linewidths=0.6 if len(paths) > 20 else 1.5))
     if paths:
         axes.scatter([p[0, 0] for p in paths], [p[0, 1] for p in paths], s=8, c=colours,
                      marker="o", label="episode start", zorder=3)
@@ -98,7 +99,7 @@ def plot_maze_paths(maze_map: list, paths: list[np.ndarray], goals: list[np.ndar
     figure.tight_layout()
     out_png = Path(out_png)
     with atomic_path(out_png) as tmp:
-        figure.savefig(tmp, format="png", dpi=dpi)
+        figure.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
     return out_png
 
 
