@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from mocapkit import __version__
+from mocapkit.cli import antgoal
 from mocapkit.cli import (
     convert, d4rl, datasets, doctor, encode, humanoid, lowlevel, run, sample, train,
 )
@@ -46,6 +47,7 @@ app.command("doctor")(doctor.doctor)
 app.add_typer(d4rl.app, name="d4rl")
 app.add_typer(train.app, name="train")
 train.app.command("lowlevel")(lowlevel.train_lowlevel)
+train.app.command("antgoal")(antgoal.train_antgoal)
 train.app.command("bc")(d4rl.train_bc)
 app.command("encode")(encode.encode)
 app.command("sample")(sample.sample)

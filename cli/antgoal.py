@@ -1,0 +1,87 @@
+"""`mocapkit train antgoal`: the goal-reaching ant policy for AntMaze data collection (PPO)."""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+import typer
+
+from mocapkit.cli.common import reports_errors
+from mocapkit.cli.train import DEVICE, LR, OUT, RESUME, SEED, print_metrics, resolve_run
+
+DEFAULT_SAMPLES = 30e6
+
+
+@reports_errors
+def train_antgoal(
+    out: Path = OUT, resume: Path = RESUME,
+    samples: float = typer.Option(None, "--samples", min=1, help="Environment steps in total "
+                                  "(rounded up to whole PPO iterations; default 30M). With "
+                                  "--resume: the new total."),
+    seed: int = SEED, envs: int = typer.Option(None, "--envs", min=1, help="Ants stepped "
+                                               "together (default 64)."),
+    lr: float = LR, device: str = DEVICE,
+    unroll: int = typer.Option(None, "--unroll", min=1, help="Steps per ant and PPO "
+                               "iteration (default 64)."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="PPO passes per iteration."),
+    minibatches: int = typer.Option(None, "--minibatches", min=1,
+                                    help="Minibatches per pass."),
+    hidden: int = typer.Option(None, "--hidden", min=1, help="Units per hidden layer."),
+    layers: int = typer.Option(None, "--layers", min=1, help="Hidden layers."),
+    eval_every: float = typer.Option(None, "--eval-every", min=1, help="Environment steps "
+                                     "between evaluations (rounded to whole iterations)."),
+    checkpoint_every: float = typer.Option(None, "--checkpoint-every", min=1,
+                                           help="Environment steps between checkpoints "
+                                                "(rounded to whole iterations)."),
+    eval_goals: int = typer.Option(None, "--eval-goals", min=1, help="Fixed-seed goals per "
+                                   "evaluation (default 100)."),
+    eval_steps: int = typer.Option(None, "--eval-steps", min=1, help="Steps an evaluation "
+                                   "episode may take to reach its goal (default 500)."),
+) -> None:
+    """Train the goal-reaching ant (PPO on N batched open-arena AntMaze ants).
+
+    The policy sees AntMaze's 27-d observation and the 2-d vector to the goal; goals lie at
+    10 x U(0, 1) m and a uniform angle from the ant; reward 10 x progress towards the goal; a
+    new goal after each one reached within 0.2 m. Evaluation (log.csv val_*, metrics.json):
+    100 fixed-seed goals from AntMaze's start state, success within 0.45 m within 500 steps
+    (success_rate, mean_steps_to_goal; noisy_*: with N(0, 0.2^2) action noise). RUN/best/
+    keeps the best evaluated policy; RUN/curves.png plots the learning curve. Resume a run
+    (also a finished one, with a larger --samples) with --resume RUN. The policy loads with
+    ``mocapkit.rl.goal_policy.load_antgoal_policy(RUN or RUN/best)``.
+
+    Example: mocapkit train antgoal --out runs/antgoal --samples 20e6
+    """
+    from mocapkit.rl.antgoal import AntGoalTrainConfig, train_antgoal as train
+    from mocapkit.train.config import replace_config
+    from mocapkit.train.run_dir import RunDir
+
+    run, resumed = resolve_run(out, resume)
+    base = RunDir(run).read_config(AntGoalTrainConfig) if resumed else AntGoalTrainConfig()
+    ppo = replace_config(base.ppo, unroll=unroll, epochs=epochs, minibatches=minibatches,
+                         hidden=hidden, layers=layers)
+    per = ppo.steps_per_iteration
+    per_iteration = (envs or base.batch_size) * ppo.unroll
+
+    def whole(value: float | None, default: float | None) -> int | None:
+        """Loop steps of the whole iterations nearest ``value`` samples (None: keep)."""
+        value = value if value is not None else (None if resumed else default)
+        return None if value is None else max(1, round(value / per_iteration)) * per
+
+    total = samples if samples is not None else (None if resumed else DEFAULT_SAMPLES)
+    config = replace_config(
+        base, ppo=ppo, batch_size=envs, lr=lr, seed=seed, device=device,
+        steps=None if total is None else -(-int(total) // per_iteration) * per,
+        eval_every=whole(eval_every, 1e6), checkpoint_every=whole(checkpoint_every, 2.5e5),
+        log_every=None if resumed else 5 * per, eval_goals=eval_goals, eval_steps=eval_steps)
+    given = {"--out": out, "--resume": resume, "--samples": samples, "--seed": seed,
+             "--envs": envs, "--lr": lr, "--device": device, "--unroll": unroll,
+             "--epochs": epochs, "--minibatches": minibatches, "--hidden": hidden,
+             "--layers": layers, "--eval-every": eval_every,
+             "--checkpoint-every": checkpoint_every, "--eval-goals": eval_goals,
+             "--eval-steps": eval_steps}
+    command = shlex.join(["mocapkit", "train", "antgoal"] + [
+        str(part) for flag, value in given.items() if value is not None
+        for part in (flag, f"{value:g}" if isinstance(value, float) else value)])
+    metrics = train(config, run, resume=resumed, command=command)
+    print_metrics(run, metrics)

@@ -1,0 +1,412 @@
+"""The goal-reaching ant trainer (`train antgoal`): PPO (`ppo`) on the batched open-arena
+AntMaze ant (`mocapkit.envs.antgoal.AntGoalEnv`), through the shared training loop.
+
+What the networks see (`goal_features`, 35 values from the 27-d AntMaze observation and the
+2-d goal vector, computed inside the policy so that it still reads exactly those 29 numbers):
+the torso height, the torso orientation relative to its heading frame (yaw removed; 3 x 3),
+the 8 hinge angles and velocities, the torso's linear velocity and the goal vector rotated
+into the heading frame (yaw about world z of the torso's x axis), its body-frame angular
+velocity and the goal distance. Nothing depends on the ant's world yaw or position, so one
+skill (walk towards a point at some bearing) serves every direction.
+
+One PPO iteration = one unroll of ``ppo.unroll`` steps on ``batch_size`` ants, then
+``ppo.epochs x ppo.minibatches`` loop steps on it; ``steps``, ``checkpoint_every`` and
+``eval_every`` are whole iterations (`steps_for_samples`), so every checkpoint lies between
+iterations and holds the environments (`GoalRolloutCollector.state_dict`): a resumed run
+continues exactly.
+
+Evaluation (log.csv's ``val_*`` every ``eval_every`` steps, RUN/metrics.json at the end):
+`evaluate_goal_reaching` on ``eval_goals`` fixed-seed goals (AntMaze's reset state, success
+within 0.45 m within ``eval_steps`` steps, no termination), with the mean action; the final
+metrics add the same with N(0, 0.2^2) action noise (what Minari's collection applies). The
+best policy by evaluation success is kept in RUN/best/ (`goal_policy.export_policy`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
+from mocapkit.envs.antgoal import (
+    AntGoalConfig, AntGoalEnv, evaluate_goal_reaching, evaluation_goals,
+)
+from mocapkit.errors import UsageError
+from mocapkit.fileio import read_json
+from mocapkit.rl.ppo import PPOConfig, PPOLearner, gae, gaussian_log_prob
+from mocapkit.train.config import TrainConfig, register_config
+from mocapkit.train.distributed import DistContext, setup_distributed
+from mocapkit.train.loop import LoopResult, prepare_run, train_loop
+from mocapkit.train.run_dir import RunDir
+from mocapkit.train.sampling import callable_batches, stream_seed
+
+FEATURE_SIZE = 35
+ENV_STREAM, ROLLOUT_STREAM, SHUFFLE_STREAM = 2, 3, 4
+"""`stream_seed` keys: goals, action noise, minibatch order."""
+BEST_DIR = "best"
+"""RUN/best/: the best evaluated policy so far (`goal_policy.export_policy` layout)."""
+NOISY_EVAL_STD = 0.2
+"""Action noise of the final noisy evaluation (Minari's collection)."""
+
+
+# -- what the networks see ----------------------------------------------------------------------
+def goal_features(observation: Tensor, goal_vector: Tensor) -> Tensor:
+    """(..., 35) heading-frame features (module docstring) from AntMaze observations
+    (..., 27) and goal vectors (..., 2) (world frame, m); in their dtype."""
+    z = observation[..., 0:1]
+    w, x, y, q = observation[..., 1], observation[..., 2], observation[..., 3], observation[..., 4]
+    joints, linear, angular = observation[..., 5:13], observation[..., 13:16], \
+        observation[..., 16:19]
+    joint_velocity = observation[..., 19:27]
+    # rotation matrix rows of the torso (body -> world)
+    r0 = torch.stack([1 - 2 * (y * y + q * q), 2 * (x * y - w * q), 2 * (x * q + w * y)], -1)
+    r1 = torch.stack([2 * (x * y + w * q), 1 - 2 * (x * x + q * q), 2 * (y * q - w * x)], -1)
+    r2 = torch.stack([2 * (x * q - w * y), 2 * (y * q + w * x), 1 - 2 * (x * x + y * y)], -1)
+    heading = torch.stack([r0[..., 0], r1[..., 0]], -1)  # torso x axis, horizontal part
+    norm = heading.norm(dim=-1, keepdim=True)
+    heading = torch.where(norm > 1e-6, heading / norm.clamp_min(1e-6),
+                          torch.tensor([1.0, 0.0], dtype=heading.dtype))
+    c, s = heading[..., 0:1], heading[..., 1:2]
+    tilt = torch.cat([c * r0 + s * r1, c * r1 - s * r0, r2], -1)  # Rz(-yaw) R, rows
+    linear_h = torch.cat([c * linear[..., 0:1] + s * linear[..., 1:2],
+                          c * linear[..., 1:2] - s * linear[..., 0:1], linear[..., 2:3]], -1)
+    goal_h = torch.cat([c * goal_vector[..., 0:1] + s * goal_vector[..., 1:2],
+                        c * goal_vector[..., 1:2] - s * goal_vector[..., 0:1]], -1)
+    distance = goal_vector.norm(dim=-1, keepdim=True)
+    return torch.cat([z, tilt, joints, joint_velocity, linear_h, angular, goal_h, distance], -1)
+
+
+class GoalActor(nn.Module):
+    """The deployable policy: (observation (N, 27), goal vector (N, 2)) -> (mean (N, 8),
+    std (8,)) through `goal_features`, the running normaliser and the Gaussian policy."""
+
+    def __init__(self, learner: PPOLearner):
+        super().__init__()
+        self.normalizer = learner.normalizer
+        self.policy = learner.policy
+
+    def forward(self, observation: Tensor, goal_vector: Tensor) -> tuple[Tensor, Tensor]:
+        features = goal_features(observation.to(torch.float64), goal_vector.to(torch.float64))
+        return self.policy(self.normalizer(features))
+
+
+# -- configuration ----------------------------------------------------------------------------
+@register_config
+@dataclass
+class AntGoalTrainConfig(TrainConfig):
+    """`train antgoal`. steps: loop steps = PPO iterations x ppo.epochs x ppo.minibatches
+    (a whole number of iterations, like checkpoint_every and eval_every). batch_size: ants
+    per process. log.csv's samples_per_s counts environment steps."""
+
+    steps: int = 20 * 250 * 6
+    batch_size: int = 64
+    lr: float = 3e-4
+    warmup_steps: int = 0
+    grad_clip: float | None = 0.5
+    checkpoint_every: int = 20 * 50
+    log_every: int = 20 * 5
+    eval_every: int = 20 * 250
+    eval_goals: int = 100  # 0: no evaluation
+    eval_seed: int = 1_000_003  # the evaluation's goals (fixed for every run)
+    eval_steps: int = 500
+    torch_threads: int = 1  # 0: keep torch's default
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    task: AntGoalConfig = field(default_factory=AntGoalConfig)
+
+    kind: typing.ClassVar[str] = "antgoal"
+
+    def __post_init__(self) -> None:
+        per = self.ppo.steps_per_iteration
+        samples = self.batch_size * self.ppo.unroll
+        if samples % self.ppo.minibatches:
+            raise UsageError(f"--envs x unroll ({samples}) must divide into "
+                             f"{self.ppo.minibatches} minibatches")
+        for name in ("steps", "checkpoint_every", "eval_every"):
+            if getattr(self, name) % per:
+                raise UsageError(f"{name} ({getattr(self, name)}) must be a whole number of PPO "
+                                 f"iterations ({per} steps each)")
+
+    @property
+    def samples_per_iteration(self) -> int:
+        return self.batch_size * self.ppo.unroll
+
+    @property
+    def samples_per_step(self) -> float:  # type: ignore[override]
+        return self.samples_per_iteration / self.ppo.steps_per_iteration
+
+    def steps_for_samples(self, samples: int) -> int:
+        """Loop steps of the fewest whole iterations with at least ``samples`` env steps."""
+        return math.ceil(samples / self.samples_per_iteration) * self.ppo.steps_per_iteration
+
+
+def build_learner(config: AntGoalTrainConfig) -> PPOLearner:
+    return PPOLearner(FEATURE_SIZE, ACTION_SIZE, config.ppo)
+
+
+# -- rollouts -----------------------------------------------------------------------------------
+class GoalRolloutCollector:
+    """Serves `PPOLearner` minibatches: at the first loop step of every iteration it steps the
+    ants ``unroll`` times with the current policy (noise from (seed, iteration, rank)), computes
+    GAE, then updates the input normaliser; the iteration's minibatches follow in an order
+    from (seed, iteration, epoch, rank)."""
+
+    def __init__(self, env: AntGoalEnv, learner: PPOLearner, config: AntGoalTrainConfig,
+                 rank: int = 0, device: torch.device = torch.device("cpu")):
+        self.env, self.learner, self.config = env, learner, config
+        self.rank, self.device = rank, device
+        self.observations = env.reset()
+        self.flat: dict[str, Tensor] = {}
+        self.order = torch.empty(0, dtype=torch.long)
+        self._reset_counters()
+
+    def _reset_counters(self) -> None:
+        self.stepping_s = self.inference_s = 0.0
+        self.iterations = self.episodes = self.goals = self.steps_seen = 0
+        self.episode_return = self.reward_sum = 0.0
+
+    def _inputs(self, observations: np.ndarray) -> Tensor:
+        obs = torch.from_numpy(observations)
+        return self.learner.normalizer(goal_features(obs[:, :OBSERVATION_SIZE],
+                                                     obs[:, OBSERVATION_SIZE:]))
+
+    def sample(self, step: int) -> dict[str, Tensor]:
+        ppo = self.config.ppo
+        iteration, within = divmod(step, ppo.steps_per_iteration)
+        epoch, minibatch = divmod(within, ppo.minibatches)
+        if within == 0:
+            self._collect(iteration)
+        if minibatch == 0:
+            generator = torch.Generator().manual_seed(
+                stream_seed(self.config.seed, SHUFFLE_STREAM, iteration, epoch, self.rank))
+            self.order = torch.randperm(self.config.samples_per_iteration, generator=generator)
+        size = self.config.samples_per_iteration // ppo.minibatches
+        rows = self.order[minibatch * size:(minibatch + 1) * size]
+        return {name: value[rows] for name, value in self.flat.items()}
+
+    @torch.no_grad()
+    def _collect(self, iteration: int) -> None:
+        env, learner, ppo = self.env, self.learner, self.config.ppo
+        steps, envs = ppo.unroll, env.num_envs
+        generator = torch.Generator().manual_seed(
+            stream_seed(self.config.seed, ROLLOUT_STREAM, iteration, self.rank))
+        inputs = torch.empty(steps + 1, envs, learner.normalizer.mean.numel())
+        actions = torch.empty(steps, envs, ACTION_SIZE)
+        log_prob = torch.empty(steps, envs)
+        values = torch.empty(steps + 1, envs)
+        rewards = torch.empty(steps, envs)
+        terminated = torch.empty(steps, envs, dtype=torch.bool)
+        truncated = torch.empty(steps, envs, dtype=torch.bool)
+        final_values = torch.zeros(steps, envs)
+        raw = []
+        for t in range(steps):
+            tick = time.perf_counter()
+            inputs[t] = self._inputs(self.observations)
+            raw.append(torch.from_numpy(self.observations))
+            mean, std = learner.policy(inputs[t].to(self.device))
+            mean, std = mean.cpu(), std.cpu()
+            actions[t] = mean + std * torch.randn(envs, ACTION_SIZE, generator=generator)
+            log_prob[t] = gaussian_log_prob(actions[t], mean, std)
+            values[t] = learner.values(inputs[t].to(self.device)).cpu()
+            tock = time.perf_counter()
+            next_obs, reward, term, trunc, info = env.step(
+                actions[t].clamp(-1.0, 1.0).to(torch.float64).numpy())
+            rewards[t] = torch.from_numpy(reward * ppo.reward_scale)
+            terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
+            if trunc.any():
+                rows = np.flatnonzero(trunc)
+                final = self._inputs(info["final_observation"][rows])
+                final_values[t, rows] = learner.values(final.to(self.device)).cpu()
+            ended = term | trunc
+            self.episodes += int(ended.sum())
+            self.episode_return += float(info["episode_return"][ended].sum())
+            self.goals += int(info["reached"].sum())
+            self.reward_sum += float(reward.sum())
+            self.steps_seen += envs
+            self.observations = next_obs
+            self.inference_s += tock - tick
+            self.stepping_s += time.perf_counter() - tock
+        inputs[steps] = self._inputs(self.observations)
+        raw.append(torch.from_numpy(self.observations))
+        values[steps] = learner.values(inputs[steps].to(self.device)).cpu()
+        advantages, returns = gae(rewards, values, terminated, truncated, final_values,
+                                  ppo.gamma, ppo.gae_lambda)
+        observed = torch.stack(raw[:-1])
+        learner.normalizer.update(goal_features(observed[..., :OBSERVATION_SIZE],
+                                                observed[..., OBSERVATION_SIZE:]))
+        self.flat = {"inputs": inputs[:-1].flatten(0, 1), "actions": actions.flatten(0, 1),
+                     "log_prob": log_prob.flatten(), "advantages": advantages.flatten(),
+                     "returns": returns.flatten()}
+        self.iterations += 1
+
+    def log_extras(self) -> dict[str, float]:
+        """Since the last call: seconds per iteration stepping the ants and in inference,
+        reward per step, goals reached per 1,000 steps, mean return of the episodes that
+        ended (NaN when none did)."""
+        iterations, steps = max(self.iterations, 1), max(self.steps_seen, 1)
+        out = {"stepping_s": self.stepping_s / iterations,
+               "inference_s": self.inference_s / iterations,
+               "train_reward_per_step": self.reward_sum / steps,
+               "train_goals_per_1000_steps": 1000.0 * self.goals / steps,
+               "train_episode_return": (self.episode_return / self.episodes if self.episodes
+                                        else float("nan"))}
+        self._reset_counters()
+        return out
+
+    # -- checkpointing (between iterations; weights-only loadable) ------------------------------
+    def state_dict(self) -> dict:
+        env = self.env.get_state()
+        arrays = {name: torch.from_numpy(np.asarray(value)) for name, value in env.items()
+                  if name != "rng"}
+        return {"env": arrays, "env_rng": env["rng"],
+                "observations": torch.from_numpy(self.observations.copy())}
+
+    def load_state_dict(self, state: dict) -> None:
+        env = {name: value.numpy() for name, value in state["env"].items()}
+        env["rng"] = state["env_rng"]
+        self.env.set_state(env)
+        self.observations = state["observations"].numpy().copy()
+
+
+# -- evaluation ---------------------------------------------------------------------------------
+def numpy_actor(actor: GoalActor, device: torch.device = torch.device("cpu")):
+    """(observation (N, 27), goal vector (N, 2)) numpy -> mean actions (N, 8) in [-1, 1]."""
+    def act(observation: np.ndarray, goal_vector: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            mean, _ = actor(torch.from_numpy(observation).to(device),
+                            torch.from_numpy(goal_vector).to(device))
+        return mean.clamp(-1.0, 1.0).cpu().numpy()
+    return act
+
+
+def evaluate_actor(actor: GoalActor, config: AntGoalTrainConfig, action_noise: float = 0.0,
+                   device: torch.device = torch.device("cpu")) -> dict[str, float]:
+    """`evaluate_goal_reaching` on the config's fixed-seed goals."""
+    goals = evaluation_goals(config.eval_goals, config.eval_seed, config.task.goal_radius)
+    return evaluate_goal_reaching(numpy_actor(actor, device), goals, config.eval_steps,
+                                  action_noise=action_noise, noise_seed=config.eval_seed)
+
+
+# -- training -----------------------------------------------------------------------------------
+@dataclass
+class AntGoalFit:
+    learner: PPOLearner
+    result: LoopResult
+    evaluation: dict[str, float]  # the final policy's ({} off rank 0)
+
+
+def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool = False,
+                  progress: bool = True, ctx: DistContext | None = None,
+                  command: str | None = None) -> dict[str, Any]:
+    """Train (or continue) a goal-reaching policy in run directory ``out``. Writes
+    RUN/metrics.json (final policy: success_rate, mean_steps_to_goal, ... and their
+    ``noisy_`` versions under N(0, 0.2^2) action noise; the best evaluated policy's as
+    ``best_*``), RUN/curves.png and RUN/best/. ``command`` is recorded in RUN/commands.txt.
+    Returns the metrics (rank 0; {} elsewhere)."""
+    from mocapkit.rl.goal_policy import export_policy
+
+    ctx = ctx or setup_distributed(config.device)
+    run = RunDir(out)
+    prepare_run(run, config, resume, ctx)
+    if ctx.is_main and command:
+        with open(run.path / "commands.txt", "a") as handle:
+            handle.write(command.rstrip() + "\n")
+    if config.torch_threads > 0:
+        torch.set_num_threads(config.torch_threads)
+    torch.manual_seed(config.seed)
+    learner = build_learner(config)
+    env = AntGoalEnv(config.batch_size, config.task,
+                     seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
+    collector = GoalRolloutCollector(env, learner, config, ctx.rank, ctx.device)
+    best_dir = run.path / BEST_DIR
+    best = {"success_rate": -1.0}
+    if (best_dir / "metrics.json").exists():
+        best = read_json(best_dir / "metrics.json")
+
+    latest: dict[str, Any] = {}
+
+    def validate(model: PPOLearner) -> dict[str, float]:
+        figures = evaluate_actor(GoalActor(model), config, device=ctx.device)
+        latest["eval"], latest["step"] = figures, model_step["step"]
+        if figures["success_rate"] > best["success_rate"]:
+            best.clear()
+            best.update(figures, step=model_step["step"],
+                        env_samples=int(model_step["step"] * config.samples_per_step))
+            export_policy(GoalActor(model), config, best_dir, metrics=dict(best))
+        return figures
+
+    model_step = {"step": 0}
+
+    def sample(step: int) -> dict[str, Tensor]:
+        model_step["step"] = step + 1  # the step a validation after this batch's update sees
+        return collector.sample(step)
+
+    result = train_loop(learner, callable_batches(sample), config, run, ctx,
+                        validate=validate if config.eval_goals else None, progress=progress,
+                        state=collector, log_extras=collector.log_extras)
+    if not ctx.is_main:
+        return {}
+    learner.eval()
+    metrics: dict[str, Any] = {**result.summary(),
+                               "env_samples": int(result.step * config.samples_per_step)}
+    if config.eval_goals:
+        actor = GoalActor(learner)
+        final = latest["eval"] if latest.get("step") == result.step else evaluate_actor(
+            actor, config, device=ctx.device)
+        noisy = evaluate_actor(actor, config, NOISY_EVAL_STD, device=ctx.device)
+        metrics.update(**final, **{f"noisy_{k}": v for k, v in noisy.items() if k != "episodes"},
+                       **{f"best_{k}": v for k, v in best.items()})
+    run.write_metrics(metrics)
+    write_curves(run, config)
+    return metrics
+
+
+# -- learning curves ----------------------------------------------------------------------------
+def read_log(run: RunDir) -> list[dict[str, float]]:
+    """log.csv's rows as floats (empty cells NaN)."""
+    if not run.log_path.exists():
+        return []
+    with open(run.log_path, newline="") as handle:
+        return [{k: float(v) if v not in ("", None) else float("nan") for k, v in row.items()}
+                for row in csv.DictReader(handle)]
+
+
+def write_curves(run: RunDir, config: AntGoalTrainConfig) -> Path | None:
+    """RUN/curves.png: evaluation success rate and training reward per step against env
+    samples (None, with a message, when matplotlib is not installed)."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed: no curves.png (pip install matplotlib)")
+        return None
+    rows = read_log(run)
+    samples = np.array([r["step"] * config.samples_per_step for r in rows]) / 1e6
+    figure, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    evaluated = [(s, r["val_success_rate"]) for s, r in zip(samples, rows)
+                 if not math.isnan(r.get("val_success_rate", float("nan")))]
+    if evaluated:
+        xs, ys = zip(*evaluated)
+        top.plot(xs, 100 * np.asarray(ys), marker="o")
+    top.axhline(80, color="grey", linestyle="--", linewidth=0.8)
+    top.set_ylabel(f"eval success (%)\n{config.eval_goals} goals, 0.45 m, {config.eval_steps} "
+                   "steps")
+    top.set_ylim(0, 100)
+    bottom.plot(samples, [r.get("train_reward_per_step", float("nan")) for r in rows])
+    bottom.set_ylabel("training reward per step")
+    bottom.set_xlabel("environment samples (millions)")
+    figure.suptitle(f"train antgoal: {run.path.name}")
+    figure.tight_layout()
+    path = run.path / "curves.png"
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path

@@ -1,0 +1,113 @@
+"""The trained goal-reaching ant policy, frozen, for AntMaze data collection:
+`load_antgoal_policy(path).act(observation, goal_vector)`.
+
+A policy directory (`export_policy`; the shipped one is `shipped_policy_path()`) holds
+``policy.pt`` (the normaliser and Gaussian policy weights, weights-only loadable),
+``config.json`` (the `train antgoal` config that built them), ``metrics.json`` (its
+evaluation) and, for the shipped one, ``command.txt`` (the commands that trained it).
+`load_antgoal_policy` also reads a `train antgoal` run directory (its ``checkpoints/final.pt``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
+from mocapkit.errors import InputError, UsageError
+from mocapkit.fileio import read_json, write_json_atomic
+from mocapkit.rl.antgoal import AntGoalTrainConfig, GoalActor, build_learner
+from mocapkit.train.config import config_from_dict, config_to_dict
+from mocapkit.train.run_dir import RunDir, load_checkpoint
+
+POLICY_FILE = "policy.pt"
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "assets" / "antgoal"
+
+
+def shipped_policy_path() -> Path:
+    """The packaged policy directory (``mocapkit/assets/antgoal``)."""
+    return SHIPPED_DIR
+
+
+@dataclass
+class GoalReachingPolicy:
+    """A frozen goal-reaching policy (CPU, eval mode, no gradients).
+
+    ``act(observation (N, 27), goal_vector (N, 2))`` -> (N, 8) float32 actions in [-1, 1]:
+    the AntMaze ``observation`` and the vector from the torso to the goal (m, world frame);
+    the Gaussian's mean, or with ``deterministic=False`` a sample (``rng`` numpy Generator)
+    clipped to [-1, 1]."""
+
+    actor: GoalActor
+    config: AntGoalTrainConfig
+    metrics: dict[str, Any]
+    path: Path
+
+    @torch.no_grad()
+    def act(self, observation: np.ndarray, goal_vector: np.ndarray, deterministic: bool = True,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        observation = np.asarray(observation, dtype=np.float64)
+        goal_vector = np.asarray(goal_vector, dtype=np.float64)
+        if observation.ndim != 2 or observation.shape[1] != OBSERVATION_SIZE:
+            raise UsageError(f"observation must be (N, {OBSERVATION_SIZE}), got "
+                             f"{observation.shape}")
+        if goal_vector.shape != (len(observation), 2):
+            raise UsageError(f"goal_vector must be ({len(observation)}, 2), got "
+                             f"{goal_vector.shape}")
+        mean, std = self.actor(torch.from_numpy(observation), torch.from_numpy(goal_vector))
+        actions = mean.numpy()
+        if not deterministic:
+            rng = rng if rng is not None else np.random.default_rng()
+            actions = actions + std.numpy() * rng.standard_normal(actions.shape)
+        return np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+    @property
+    def action_size(self) -> int:
+        return ACTION_SIZE
+
+
+def export_policy(actor: GoalActor, config: AntGoalTrainConfig, out: str | Path,
+                  metrics: dict[str, Any] | None = None, command: str | None = None) -> Path:
+    """Write a policy directory (module docstring) for ``actor``; returns it."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {name: value.detach().cpu().clone() for name, value in actor.state_dict().items()}
+    torch.save(state, out / POLICY_FILE)
+    write_json_atomic(out / "config.json", config_to_dict(config))
+    if metrics is not None:
+        write_json_atomic(out / "metrics.json", metrics)
+    if command is not None:
+        (out / "command.txt").write_text(command.rstrip() + "\n")
+    return out
+
+
+def load_antgoal_policy(path: str | Path | None = None) -> GoalReachingPolicy:
+    """The policy of a policy directory (`export_policy`) or of a finished `train antgoal`
+    run; None: the shipped one."""
+    path = Path(path) if path is not None else shipped_policy_path()
+    if (path / POLICY_FILE).exists():
+        config_path = path / "config.json"
+        if not config_path.exists():
+            raise InputError(config_path, "missing: a policy directory needs its config.json")
+        config = config_from_dict(read_json(config_path), AntGoalTrainConfig)
+        actor = GoalActor(build_learner(config))
+        actor.load_state_dict(torch.load(path / POLICY_FILE, map_location="cpu",
+                                         weights_only=True))
+        metrics_path = path / "metrics.json"
+        metrics = read_json(metrics_path) if metrics_path.exists() else {}
+    elif (path / "config.json").exists():
+        run = RunDir(path)
+        config = run.read_config(AntGoalTrainConfig)
+        learner = build_learner(config)
+        learner.load_state_dict(load_checkpoint(run.finished_checkpoint())["model"])
+        actor = GoalActor(learner)
+        metrics = read_json(run.metrics_path) if run.metrics_path.exists() else {}
+    else:
+        raise InputError(path, f"neither a policy directory ({POLICY_FILE}) nor a train "
+                               "antgoal run (config.json)")
+    actor.eval().requires_grad_(False)
+    return GoalReachingPolicy(actor, config, metrics, path)
