@@ -176,7 +176,10 @@ def test_flipped_ants_terminate_and_episodes_truncate():
     flipped[0, 2] = 0.3
     env.ants.set_qpos_qvel(np.arange(2), flipped, np.zeros((2, 14)))
     assert torso_up_z(env.ants.qpos[0]) == pytest.approx(-1.0)
-    obs, _, terminated, truncated, info = env.step(np.zeros((2, 8)))
+    before = np.linalg.norm(env.goals - env.ants.xy, axis=-1)
+    obs, reward, terminated, truncated, info = env.step(np.zeros((2, 8)))
+    after = np.linalg.norm(info["final_observation"][:, 27:], axis=-1)
+    np.testing.assert_allclose(reward, 10.0 * (before - after) - [50.0, 0.0], atol=1e-9)
     np.testing.assert_array_equal(terminated, [True, False])
     assert not truncated.any()
     assert obs[0, 0] == pytest.approx(0.75) and env.steps[0] == 0  # restarted

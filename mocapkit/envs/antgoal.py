@@ -7,13 +7,16 @@ goal-reaching policy of Minari's AntMaze data collection is trained on.
   when drawn (Minari's rule; the distance is uniform, not the area).
 * **Reward**: ``progress_scale`` x (distance to the goal before the step - after it), m
   (Minari: forward reward scale 10), plus ``success_bonus`` on a step that ends within
-  ``success_distance`` of the goal. The step's reward is measured against the goal it started
-  with; then a reached goal is replaced by a new one drawn from the ant's new xy.
+  ``success_distance`` of the goal, minus ``flip_penalty`` on a step that ends flipped. The
+  step's reward is measured against the goal it started with; then a reached goal is
+  replaced by a new one drawn from the ant's new xy.
 * **Episodes**: start at AntMaze's reset state (torso at the origin, 0.75 m, upright, at rest);
   **truncated** after ``episode_steps`` steps. Training-only **termination** when the ant is
   flipped (torso z axis pointing below the horizon: ``flip_termination``) or MuJoCo diverged;
   a flipped ant cannot right itself, so these episodes are restarted instead of wasting
-  samples. AntMaze itself never terminates, so the policy is evaluated without it.
+  samples. Losing the rest of an episode's progress alone was too weak a deterrent: without
+  the penalty, the faster gaits after 2M samples of training ended 24 % of the evaluation
+  episodes flipped. AntMaze itself never terminates, so the policy is evaluated without it.
 
 Finished episodes are reset inside `step`; ``info['final_observation']`` holds the last
 observation of a truncated episode (to bootstrap from).
@@ -45,6 +48,7 @@ class AntGoalConfig:
     success_distance: float = 0.2  # a goal counts as reached (and is replaced) within this
     progress_scale: float = 10.0  # reward per m of distance to the goal removed
     success_bonus: float = 0.0  # reward added on a step that reaches the goal
+    flip_penalty: float = 50.0  # reward subtracted on a step that ends flipped (= 5 m)
     episode_steps: int = 1000  # truncation
     flip_termination: bool = True  # end (terminate) episodes of a flipped ant
 
@@ -68,10 +72,12 @@ def torso_up_z(qpos: np.ndarray) -> np.ndarray:
 
 
 def progress_reward(distance_before: np.ndarray, distance_after: np.ndarray,
-                    reached: np.ndarray, config: AntGoalConfig) -> np.ndarray:
-    """(N,) reward: progress_scale * (before - after) + success_bonus where ``reached``."""
+                    reached: np.ndarray, flipped: np.ndarray, config: AntGoalConfig
+                    ) -> np.ndarray:
+    """(N,) reward: progress_scale * (before - after) + success_bonus where ``reached`` -
+    flip_penalty where ``flipped``."""
     return (config.progress_scale * (distance_before - distance_after)
-            + config.success_bonus * reached)
+            + config.success_bonus * reached - config.flip_penalty * flipped)
 
 
 class AntGoalEnv:
@@ -119,7 +125,8 @@ class AntGoalEnv:
         diverged = ants.step(actions)
         after = np.linalg.norm(self.goals - ants.xy, axis=-1)
         reached = after <= config.success_distance
-        reward = progress_reward(before, after, reached, config)
+        flipped = torso_up_z(ants.qpos) < 0.0
+        reward = progress_reward(before, after, reached, flipped, config)
         finite = np.isfinite(ants.qpos).all(-1) & np.isfinite(ants.qvel).all(-1)
         reward = np.where(diverged | ~finite, 0.0, reward)
         self.steps += 1
@@ -131,7 +138,7 @@ class AntGoalEnv:
                 self._rng, len(rows), config.goal_radius)
         terminated = diverged | ~finite
         if config.flip_termination:
-            terminated |= torso_up_z(ants.qpos) < 0.0
+            terminated |= flipped
         truncated = ~terminated & (self.steps >= config.episode_steps)
         final = self.observations()
         ended = terminated | truncated
@@ -176,9 +183,11 @@ def evaluate_goal_reaching(actor: GoalActor, goals: np.ndarray, max_steps: int =
     ``max_steps`` steps. ``action_noise``: std of Gaussian noise added to the actions before
     clipping to [-1, 1] (Minari's collection uses 0.2).
 
-    Returns ``success_rate``, ``mean_steps_to_goal`` (steps to the first success, over the
-    successful episodes; NaN when none), ``mean_final_distance`` (m, at the first success or
-    the last step), ``flipped_rate`` (episodes whose ant ended flipped) and ``episodes``."""
+    Every episode runs ``max_steps`` steps (after a success the ant keeps acting towards its
+    goal). Returns ``success_rate``, ``mean_steps_to_goal`` (steps to the first success, over
+    the successful episodes; NaN when none), ``mean_final_distance`` (m, at the first success
+    or the last step), ``flipped_rate`` (episodes in which the ant was flipped at some step)
+    and ``episodes``."""
     count = len(goals)
     ants = AntBatch(count)
     ants.reset(np.arange(count))
@@ -186,6 +195,7 @@ def evaluate_goal_reaching(actor: GoalActor, goals: np.ndarray, max_steps: int =
     rng = np.random.default_rng(noise_seed)
     steps_to_goal = np.full(count, -1, dtype=np.int64)
     final_distance = np.linalg.norm(goals - ants.xy, axis=-1)
+    flipped = np.zeros(count, dtype=bool)
     for t in range(1, max_steps + 1):
         actions = np.asarray(actor(ants.observations(), goals - ants.xy), dtype=np.float64)
         if action_noise:
@@ -195,12 +205,11 @@ def evaluate_goal_reaching(actor: GoalActor, goals: np.ndarray, max_steps: int =
         running = steps_to_goal < 0
         final_distance[running] = distance[running]
         steps_to_goal[running & (distance <= success_distance)] = t
-        if (steps_to_goal >= 0).all():
-            break
+        flipped |= torso_up_z(ants.qpos) < 0.0
     success = steps_to_goal >= 0
     return {"success_rate": float(success.mean()),
             "mean_steps_to_goal": float(steps_to_goal[success].mean()) if success.any()
             else float("nan"),
             "mean_final_distance": float(final_distance.mean()),
-            "flipped_rate": float((torso_up_z(ants.qpos) < 0.0).mean()),
+            "flipped_rate": float(flipped.mean()),
             "episodes": count}

@@ -160,9 +160,9 @@ class GoalRolloutCollector:
     from (seed, iteration, epoch, rank)."""
 
     def __init__(self, env: AntGoalEnv, learner: PPOLearner, config: AntGoalTrainConfig,
-                 rank: int = 0, device: torch.device = torch.device("cpu")):
+                 rank: int = 0, device: torch.device | None = None):
         self.env, self.learner, self.config = env, learner, config
-        self.rank, self.device = rank, device
+        self.rank, self.device = rank, device or torch.device("cpu")
         self.observations = env.reset()
         self.flat: dict[str, Tensor] = {}
         self.order = torch.empty(0, dtype=torch.long)
@@ -277,8 +277,10 @@ class GoalRolloutCollector:
 
 
 # -- evaluation ---------------------------------------------------------------------------------
-def numpy_actor(actor: GoalActor, device: torch.device = torch.device("cpu")):
+def numpy_actor(actor: GoalActor, device: torch.device | None = None):
     """(observation (N, 27), goal vector (N, 2)) numpy -> mean actions (N, 8) in [-1, 1]."""
+    device = device or torch.device("cpu")
+
     def act(observation: np.ndarray, goal_vector: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             mean, _ = actor(torch.from_numpy(observation).to(device),
@@ -288,7 +290,7 @@ def numpy_actor(actor: GoalActor, device: torch.device = torch.device("cpu")):
 
 
 def evaluate_actor(actor: GoalActor, config: AntGoalTrainConfig, action_noise: float = 0.0,
-                   device: torch.device = torch.device("cpu")) -> dict[str, float]:
+                   device: torch.device | None = None) -> dict[str, float]:
     """`evaluate_goal_reaching` on the config's fixed-seed goals."""
     goals = evaluation_goals(config.eval_goals, config.eval_seed, config.task.goal_radius)
     return evaluate_goal_reaching(numpy_actor(actor, device), goals, config.eval_steps,
