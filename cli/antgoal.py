@@ -38,6 +38,15 @@ def train_antgoal(
                                    "evaluation (default 100)."),
     eval_steps: int = typer.Option(None, "--eval-steps", min=1, help="Steps an evaluation "
                                    "episode may take to reach its goal (default 500)."),
+    init_from: Path = typer.Option(None, "--init-from", help="A finished train antgoal run: "
+                                   "start from its networks (warm start with new settings)."),
+    flip_penalty: float = typer.Option(None, "--flip-penalty", min=0.0, help="Training "
+                                       "reward lost when the ant flips (default 50)."),
+    flip_up_z: float = typer.Option(None, "--flip-up-z", min=-1.0, max=1.0, help="Training "
+                                    "only: the ant counts as flipped (episode terminated, "
+                                    "penalty) when its torso's up axis has a world z below "
+                                    "this (default 0: past horizontal; 0.5: tilted past "
+                                    "60 deg)."),
 ) -> None:
     """Train the goal-reaching ant (PPO on N batched open-arena AntMaze ants).
 
@@ -60,6 +69,7 @@ def train_antgoal(
     base = RunDir(run).read_config(AntGoalTrainConfig) if resumed else AntGoalTrainConfig()
     ppo = replace_config(base.ppo, unroll=unroll, epochs=epochs, minibatches=minibatches,
                          hidden=hidden, layers=layers)
+    task = replace_config(base.task, flip_penalty=flip_penalty, flip_up_z=flip_up_z)
     per = ppo.steps_per_iteration
     per_iteration = (envs or base.batch_size) * ppo.unroll
 
@@ -70,16 +80,18 @@ def train_antgoal(
 
     total = samples if samples is not None else (None if resumed else DEFAULT_SAMPLES)
     config = replace_config(
-        base, ppo=ppo, batch_size=envs, lr=lr, seed=seed, device=device,
+        base, ppo=ppo, task=task, batch_size=envs, lr=lr, seed=seed, device=device,
         steps=None if total is None else -(-int(total) // per_iteration) * per,
         eval_every=whole(eval_every, 1e6), checkpoint_every=whole(checkpoint_every, 2.5e5),
-        log_every=None if resumed else 5 * per, eval_goals=eval_goals, eval_steps=eval_steps)
+        log_every=None if resumed else 5 * per, eval_goals=eval_goals, eval_steps=eval_steps,
+        init_from=str(init_from.resolve()) if init_from is not None else None)
     given = {"--out": out, "--resume": resume, "--samples": samples, "--seed": seed,
              "--envs": envs, "--lr": lr, "--device": device, "--unroll": unroll,
              "--epochs": epochs, "--minibatches": minibatches, "--hidden": hidden,
              "--layers": layers, "--eval-every": eval_every,
              "--checkpoint-every": checkpoint_every, "--eval-goals": eval_goals,
-             "--eval-steps": eval_steps}
+             "--eval-steps": eval_steps, "--init-from": init_from,
+             "--flip-penalty": flip_penalty, "--flip-up-z": flip_up_z}
     command = shlex.join(["mocapkit", "train", "antgoal"] + [
         str(part) for flag, value in given.items() if value is not None
         for part in (flag, f"{value:g}" if isinstance(value, float) else value)])

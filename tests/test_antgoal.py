@@ -20,9 +20,11 @@ from mocapkit.envs.ant import FRAME_SKIP, AntBatch, ant_xml_path
 from mocapkit.envs.antgoal import (
     AntGoalConfig, AntGoalEnv, evaluate_goal_reaching, sample_goal_offsets, torso_up_z,
 )
+from mocapkit.errors import UsageError
+from mocapkit.fileio import sha256_file
 from mocapkit.offline.envs import make_env
 from mocapkit.rl.antgoal import AntGoalTrainConfig, goal_features, train_antgoal
-from mocapkit.rl.goal_policy import load_antgoal_policy, shipped_policy_path
+from mocapkit.rl.goal_policy import load_antgoal_policy, ship_policy, shipped_policy_path
 from mocapkit.rl.ppo import PPOConfig, RunningNorm, gae
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 
@@ -283,6 +285,25 @@ def test_resume_continues_exactly(tmp_path):
         assert straight[key] == resumed[key]
 
 
+def test_init_from_warm_starts_a_new_run(tmp_path):
+    config = tiny_config()
+    train_antgoal(config, tmp_path / "first", progress=False)
+    first = load_checkpoint(RunDir(tmp_path / "first").final_checkpoint)
+    warm = dataclasses.replace(config, steps=config.ppo.steps_per_iteration,
+                               init_from=str(tmp_path / "first"),
+                               task=dataclasses.replace(config.task, flip_penalty=500.0))
+    train_antgoal(warm, tmp_path / "warm", progress=False)
+    second = load_checkpoint(RunDir(tmp_path / "warm").final_checkpoint)
+    assert second["provenance"]["init_from_sha256"] == sha256_file(
+        RunDir(tmp_path / "first").final_checkpoint)
+    # the normaliser went on from the first run's statistics: one more unroll counted
+    assert second["model"]["normalizer.count"] == (first["model"]["normalizer.count"]
+                                                   + config.samples_per_iteration)
+    with pytest.raises(UsageError, match="do not fit"):
+        train_antgoal(dataclasses.replace(warm, ppo=dataclasses.replace(config.ppo, hidden=8)),
+                      tmp_path / "misfit", progress=False)
+
+
 def test_train_antgoal_cli_writes_a_loadable_run(tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(app, ["train", "antgoal", "--out", str(out), "--samples", "64",
@@ -301,6 +322,11 @@ def test_train_antgoal_cli_writes_a_loadable_run(tmp_path):
         actions = policy.act(np.zeros((3, 27)), np.ones((3, 2)))
         assert actions.shape == (3, 8) and actions.dtype == np.float32
         assert np.abs(actions).max() <= 1.0
+    shipped = ship_policy(out, tmp_path / "shipped")
+    assert {"success_rate", "noisy_success_rate", "env_samples"} <= shipped.keys()
+    assert "train antgoal --out" in (tmp_path / "shipped" / "command.txt").read_text()
+    assert load_antgoal_policy(tmp_path / "shipped").metrics["success_rate"] == shipped[
+        "success_rate"]
     # resuming with a larger total continues the same run; other settings are refused
     again = CliRunner().invoke(app, ["train", "antgoal", "--resume", str(out), "--samples",
                                      "96"])
@@ -312,17 +338,18 @@ def test_train_antgoal_cli_writes_a_loadable_run(tmp_path):
 
 
 @pytest.mark.slow
-def test_training_reduces_the_distance_to_goals(tmp_path):
-    """~400k samples (a few CPU minutes): the evaluation's final distance to the goals falls
-    well below the untrained policy's."""
+def test_training_improves_goal_reaching(tmp_path):
+    """~1M samples (5-10 CPU minutes) of the default settings: evaluation success and final
+    distance to the goals well beyond the untrained policy's (measured: 45 % vs 4 %)."""
     ppo = PPOConfig()
     per = ppo.steps_per_iteration
-    config = AntGoalTrainConfig(steps=100 * per, checkpoint_every=50 * per, log_every=10 * per,
-                                eval_every=100 * per, eval_goals=50, device="cpu")
+    config = AntGoalTrainConfig(steps=250 * per, checkpoint_every=250 * per,
+                                log_every=10 * per, eval_every=250 * per, device="cpu")
     untrained = train_antgoal(dataclasses.replace(config, steps=per), tmp_path / "untrained",
                               progress=False)
     trained = train_antgoal(config, tmp_path / "trained", progress=False)
-    assert trained["mean_final_distance"] < untrained["mean_final_distance"] - 0.5
+    assert trained["success_rate"] >= untrained["success_rate"] + 0.2
+    assert trained["mean_final_distance"] <= untrained["mean_final_distance"] - 1.0
 
 
 # -- the shipped policy -------------------------------------------------------------------------
@@ -338,3 +365,22 @@ def test_shipped_policy_reaches_a_near_goal():
     goals = 1.5 * np.stack([np.cos(angles), np.sin(angles)], axis=-1)
     result = evaluate_goal_reaching(policy.act, goals, max_steps=200)
     assert result["success_rate"] == 1.0
+
+
+def test_shipped_policy_reaches_antmaze_s_own_goal_in_gymnasium_robotics():
+    """In the real AntMazeEnv (block-free map, D4RL settings), fed AntMaze's observation and
+    desired_goal - achieved_goal, the shipped policy reaches AntMaze's own goal (~8-10 m
+    away), with Minari's N(0, 0.2^2) action noise, by AntMaze's own success flag."""
+    policy = load_antgoal_policy()
+    env = make_env("AntMaze_UMaze-v4", maze_map=OPEN_MAP)
+    rng = np.random.default_rng(0)
+    obs, info = env.reset(seed=1)
+    assert np.linalg.norm(obs["desired_goal"] - obs["achieved_goal"]) > 7.0
+    for _ in range(400):
+        action = policy.act(obs["observation"][None],
+                            (obs["desired_goal"] - obs["achieved_goal"])[None])[0]
+        obs, _, _, _, info = env.step(np.clip(action + 0.2 * rng.standard_normal(8), -1, 1))
+        if info["success"]:
+            break
+    env.close()
+    assert info["success"]

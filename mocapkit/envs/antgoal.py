@@ -49,6 +49,7 @@ class AntGoalConfig:
     progress_scale: float = 10.0  # reward per m of distance to the goal removed
     success_bonus: float = 0.0  # reward added on a step that reaches the goal
     flip_penalty: float = 50.0  # reward subtracted on a step that ends flipped (= 5 m)
+    flip_up_z: float = 0.0  # flipped: torso z axis' world z below this (0: past horizontal)
     episode_steps: int = 1000  # truncation
     flip_termination: bool = True  # end (terminate) episodes of a flipped ant
 
@@ -125,7 +126,7 @@ class AntGoalEnv:
         diverged = ants.step(actions)
         after = np.linalg.norm(self.goals - ants.xy, axis=-1)
         reached = after <= config.success_distance
-        flipped = torso_up_z(ants.qpos) < 0.0
+        flipped = torso_up_z(ants.qpos) < config.flip_up_z
         reward = progress_reward(before, after, reached, flipped, config)
         finite = np.isfinite(ants.qpos).all(-1) & np.isfinite(ants.qvel).all(-1)
         reward = np.where(diverged | ~finite, 0.0, reward)
@@ -213,3 +214,32 @@ def evaluate_goal_reaching(actor: GoalActor, goals: np.ndarray, max_steps: int =
             "mean_final_distance": float(final_distance.mean()),
             "flipped_rate": float(flipped.mean()),
             "episodes": count}
+
+
+def evaluate_continuing(actor: GoalActor, num_envs: int = 100, steps: int = 1000,
+                        action_noise: float = 0.2, radius: float = 10.0,
+                        success_distance: float = EVAL_SUCCESS_DISTANCE, seed: int = 0
+                        ) -> dict[str, float]:
+    """Episodes as AntMaze data collection runs them: ``num_envs`` ants from AntMaze's reset
+    state for ``steps`` steps (1,000: Minari's episode length) with N(0, action_noise^2)
+    action noise, a new goal (`sample_goal_offsets`) whenever one is reached within
+    ``success_distance``. Returns ``flipped_rate`` (episodes in which the ant was flipped at
+    some step: lost for the rest of the episode) and ``goals_per_episode`` (goals reached
+    before any flip)."""
+    rng = np.random.default_rng(seed)
+    ants = AntBatch(num_envs)
+    ants.reset(np.arange(num_envs))
+    goals = ants.xy + sample_goal_offsets(rng, num_envs, radius)
+    flipped = np.zeros(num_envs, dtype=bool)
+    reached = np.zeros(num_envs, dtype=np.int64)
+    for _ in range(steps):
+        actions = np.asarray(actor(ants.observations(), goals - ants.xy), dtype=np.float64)
+        actions = actions + action_noise * rng.standard_normal(actions.shape)
+        ants.step(np.clip(actions, -1.0, 1.0))
+        flipped |= torso_up_z(ants.qpos) < 0.0
+        hit = np.linalg.norm(goals - ants.xy, axis=-1) <= success_distance
+        reached += hit & ~flipped
+        if hit.any():
+            goals[hit] = ants.xy[hit] + sample_goal_offsets(rng, int(hit.sum()), radius)
+    return {"flipped_rate": float(flipped.mean()),
+            "goals_per_episode": float(reached.mean())}

@@ -13,13 +13,17 @@ One PPO iteration = one unroll of ``ppo.unroll`` steps on ``batch_size`` ants, t
 ``ppo.epochs x ppo.minibatches`` loop steps on it; ``steps``, ``checkpoint_every`` and
 ``eval_every`` are whole iterations (`steps_for_samples`), so every checkpoint lies between
 iterations and holds the environments (`GoalRolloutCollector.state_dict`): a resumed run
-continues exactly.
+continues exactly. ``init_from`` warm-starts a new run (new settings, e.g. the task's) from the
+networks of a finished one (its checkpoint's sha256 is the new run's provenance).
 
 Evaluation (log.csv's ``val_*`` every ``eval_every`` steps, RUN/metrics.json at the end):
 `evaluate_goal_reaching` on ``eval_goals`` fixed-seed goals (AntMaze's reset state, success
 within 0.45 m within ``eval_steps`` steps, no termination), with the mean action; the final
-metrics add the same with N(0, 0.2^2) action noise (what Minari's collection applies). The
-best policy by evaluation success is kept in RUN/best/ (`goal_policy.export_policy`).
+metrics add the same with N(0, 0.2^2) action noise (what Minari's collection applies) and
+``continuing_*``: ``eval_goals`` episodes of 2 x ``eval_steps`` (1,000) steps with that noise
+and a new goal on each success (`evaluate_continuing`: how many collection episodes a flip
+would spoil). The best policy by evaluation success (then fewest flips) is kept in RUN/best/
+(`goal_policy.export_policy`).
 """
 
 from __future__ import annotations
@@ -38,15 +42,15 @@ from torch import Tensor, nn
 
 from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
 from mocapkit.envs.antgoal import (
-    AntGoalConfig, AntGoalEnv, evaluate_goal_reaching, evaluation_goals,
+    AntGoalConfig, AntGoalEnv, evaluate_continuing, evaluate_goal_reaching, evaluation_goals,
 )
 from mocapkit.errors import UsageError
-from mocapkit.fileio import read_json
+from mocapkit.fileio import read_json, sha256_file
 from mocapkit.rl.ppo import PPOConfig, PPOLearner, gae, gaussian_log_prob
 from mocapkit.train.config import TrainConfig, register_config
 from mocapkit.train.distributed import DistContext, setup_distributed
 from mocapkit.train.loop import LoopResult, prepare_run, train_loop
-from mocapkit.train.run_dir import RunDir
+from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.sampling import callable_batches, stream_seed
 
 FEATURE_SIZE = 35
@@ -74,7 +78,7 @@ def goal_features(observation: Tensor, goal_vector: Tensor) -> Tensor:
     heading = torch.stack([r0[..., 0], r1[..., 0]], -1)  # torso x axis, horizontal part
     norm = heading.norm(dim=-1, keepdim=True)
     heading = torch.where(norm > 1e-6, heading / norm.clamp_min(1e-6),
-                          torch.tensor([1.0, 0.0], dtype=heading.dtype))
+                          torch.tensor([1.0, 0.0], dtype=heading.dtype, device=heading.device))
     c, s = heading[..., 0:1], heading[..., 1:2]
     tilt = torch.cat([c * r0 + s * r1, c * r1 - s * r0, r2], -1)  # Rz(-yaw) R, rows
     linear_h = torch.cat([c * linear[..., 0:1] + s * linear[..., 1:2],
@@ -119,6 +123,7 @@ class AntGoalTrainConfig(TrainConfig):
     eval_seed: int = 1_000_003  # the evaluation's goals (fixed for every run)
     eval_steps: int = 500
     torch_threads: int = 1  # 0: keep torch's default
+    init_from: str | None = None  # a finished train antgoal run whose networks start this one
     ppo: PPOConfig = field(default_factory=PPOConfig)
     task: AntGoalConfig = field(default_factory=AntGoalConfig)
 
@@ -174,9 +179,9 @@ class GoalRolloutCollector:
         self.episode_return = self.reward_sum = 0.0
 
     def _inputs(self, observations: np.ndarray) -> Tensor:
-        obs = torch.from_numpy(observations)
+        obs = torch.from_numpy(observations).to(self.device)
         return self.learner.normalizer(goal_features(obs[:, :OBSERVATION_SIZE],
-                                                     obs[:, OBSERVATION_SIZE:]))
+                                                     obs[:, OBSERVATION_SIZE:])).cpu()
 
     def sample(self, step: int) -> dict[str, Tensor]:
         ppo = self.config.ppo
@@ -239,7 +244,7 @@ class GoalRolloutCollector:
         values[steps] = learner.values(inputs[steps].to(self.device)).cpu()
         advantages, returns = gae(rewards, values, terminated, truncated, final_values,
                                   ppo.gamma, ppo.gae_lambda)
-        observed = torch.stack(raw[:-1])
+        observed = torch.stack(raw[:-1]).to(self.device)
         learner.normalizer.update(goal_features(observed[..., :OBSERVATION_SIZE],
                                                 observed[..., OBSERVATION_SIZE:]))
         self.flat = {"inputs": inputs[:-1].flatten(0, 1), "actions": actions.flatten(0, 1),
@@ -298,6 +303,18 @@ def evaluate_actor(actor: GoalActor, config: AntGoalTrainConfig, action_noise: f
 
 
 # -- training -----------------------------------------------------------------------------------
+def warm_start(learner: PPOLearner, run: str | Path) -> dict[str, str]:
+    """Load the networks and input normaliser of finished run ``run`` (checkpoints/final.pt)
+    into ``learner`` (same sizes); returns the provenance that ties the new run to them."""
+    path = RunDir(run).finished_checkpoint()
+    try:
+        learner.load_state_dict(load_checkpoint(path)["model"])
+    except RuntimeError as err:
+        raise UsageError(f"--init-from {run}: its networks do not fit this config "
+                         f"({str(err).splitlines()[0]})") from None
+    return {"init_from_sha256": sha256_file(path)}
+
+
 @dataclass
 class AntGoalFit:
     learner: PPOLearner
@@ -325,6 +342,7 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
         torch.set_num_threads(config.torch_threads)
     torch.manual_seed(config.seed)
     learner = build_learner(config)
+    provenance = warm_start(learner, config.init_from) if config.init_from else {}
     env = AntGoalEnv(config.batch_size, config.task,
                      seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
     collector = GoalRolloutCollector(env, learner, config, ctx.rank, ctx.device)
@@ -338,7 +356,8 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
     def validate(model: PPOLearner) -> dict[str, float]:
         figures = evaluate_actor(GoalActor(model), config, device=ctx.device)
         latest["eval"], latest["step"] = figures, model_step["step"]
-        if figures["success_rate"] > best["success_rate"]:
+        if (figures["success_rate"], -figures["flipped_rate"]) > (
+                best["success_rate"], -best.get("flipped_rate", 1.0)):
             best.clear()
             best.update(figures, step=model_step["step"],
                         env_samples=int(model_step["step"] * config.samples_per_step))
@@ -352,6 +371,7 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
         return collector.sample(step)
 
     result = train_loop(learner, callable_batches(sample), config, run, ctx,
+                        provenance=provenance,
                         validate=validate if config.eval_goals else None, progress=progress,
                         state=collector, log_extras=collector.log_extras)
     if not ctx.is_main:
@@ -364,7 +384,11 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
         final = latest["eval"] if latest.get("step") == result.step else evaluate_actor(
             actor, config, device=ctx.device)
         noisy = evaluate_actor(actor, config, NOISY_EVAL_STD, device=ctx.device)
+        continuing = evaluate_continuing(numpy_actor(actor, ctx.device), config.eval_goals,
+                                         2 * config.eval_steps, NOISY_EVAL_STD,
+                                         seed=config.eval_seed)
         metrics.update(**final, **{f"noisy_{k}": v for k, v in noisy.items() if k != "episodes"},
+                       **{f"continuing_{k}": v for k, v in continuing.items()},
                        **{f"best_{k}": v for k, v in best.items()})
     run.write_metrics(metrics)
     write_curves(run, config)

@@ -85,6 +85,35 @@ def export_policy(actor: GoalActor, config: AntGoalTrainConfig, out: str | Path,
     return out
 
 
+def ship_policy(run: str | Path, out: str | Path) -> dict[str, Any]:
+    """Write the best evaluated policy of `train antgoal` run ``run`` (RUN/best) as a policy
+    directory ``out``: its weights and config, metrics.json with the evaluation without and
+    with N(0, 0.2^2) action noise (``noisy_*``), the continuing-episode figures
+    (``continuing_*``, `evaluate_continuing`) and the run's sample count, and command.txt with
+    the run's commands (RUN/commands.txt). Returns the metrics."""
+    from mocapkit.envs.antgoal import evaluate_continuing
+    from mocapkit.rl.antgoal import BEST_DIR, NOISY_EVAL_STD, evaluate_actor, numpy_actor
+
+    run = Path(run)
+    policy = load_antgoal_policy(run / BEST_DIR)
+    commands_path = run / "commands.txt"
+    if not commands_path.exists():
+        raise InputError(commands_path, "missing: the run's commands are shipped with it")
+    noisy = evaluate_actor(policy.actor, policy.config, NOISY_EVAL_STD)
+    continuing = evaluate_continuing(numpy_actor(policy.actor), policy.config.eval_goals,
+                                     2 * policy.config.eval_steps, NOISY_EVAL_STD,
+                                     seed=policy.config.eval_seed)
+    metrics = {**evaluate_actor(policy.actor, policy.config),
+               **{f"noisy_{k}": v for k, v in noisy.items() if k != "episodes"},
+               **{f"continuing_{k}": v for k, v in continuing.items()},
+               "noisy_action_std": NOISY_EVAL_STD,
+               "step": policy.metrics.get("step"), "env_samples": policy.metrics.get(
+                   "env_samples")}
+    export_policy(policy.actor, policy.config, out, metrics=metrics,
+                  command=commands_path.read_text())
+    return metrics
+
+
 def load_antgoal_policy(path: str | Path | None = None) -> GoalReachingPolicy:
     """The policy of a policy directory (`export_policy`) or of a finished `train antgoal`
     run; None: the shipped one."""
