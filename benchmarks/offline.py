@@ -5,8 +5,9 @@ Minari) under a temporary ``MINARI_DATASETS_PATH``, then measures, best of ``--r
 
   import           `mocapkit.offline.minari_io.import_minari` (read through Minari, write HDF5
                    shards + manifest statistics), steps/s
-  minari iterate   the baseline: Minari's own ``iterate_episodes`` over the same dataset, every
-                   array touched, steps/s
+  read ceiling     Minari's own ``iterate_episodes`` over the same dataset, every array
+                   touched, steps/s: it only reads, while import also writes shards and computes
+                   statistics, so import / ceiling says how much of the reading rate is left
   bc               training steps/s of `mocapkit train bc` (AntMaze config, batch 256, the
                    shared loop) on the imported data, CPU (``--threads`` intra-op threads;
                    default torch's), and on CUDA when present (``bc_cuda_steps_per_s``)
@@ -26,26 +27,27 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from timing import best_rate
 import torch
+
+from timing import best_rate
 
 ENV_ID = "AntMaze_Medium_Diverse_GR-v4"
 DATASET_ID = "bench/antmaze-random-v0"
 
 
 def bc_rate(dataset_path: Path, device: str, steps: int, work: Path) -> float:
-    """Training steps/s of `mocapkit train bc` (`mocapkit.offline.training.train_bc`: the
+    """Training steps/s of `mocapkit train bc` (`mocapkit.pipelines.offline.train_bc_stage`: the
     AntMaze config, batch 256, the shared loop with its DataLoader batches, logging and
     checkpoints) on ``device``, from the loop's own log.csv rates; the first logged interval
     (warm-up) is left out."""
     from mocapkit.offline.models import bc_config
-    from mocapkit.offline.training import train_bc
+    from mocapkit.pipelines.offline import train_bc_stage
 
     interval = max(1, steps // 5)
     run = work / f"bc-{device}"
     config = bc_config("antmaze", steps=interval * 6, log_every=interval, device=device,
                        checkpoint_every=10 ** 9)
-    train_bc(config, dataset_path, run, progress=False)
+    train_bc_stage(config, dataset_path, run)
     with open(run / "log.csv", newline="") as handle:
         rates = [float(row["steps_per_s"]) for row in csv.DictReader(handle)][1:]
     return len(rates) * interval / sum(interval / rate for rate in rates)
@@ -62,6 +64,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+        os.environ["MOCAPKIT_THREADS"] = str(args.threads)  # the trainers' thread rule
 
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(tmp) / "minari")
@@ -107,13 +110,13 @@ def main() -> None:
     print(f"{'measurement':40s} {'steps/s':>12s}")
     rows = [("collect (real env + Minari write)", "collect_steps_per_s"),
             ("import (Minari -> offline HDF5)", "import_steps_per_s"),
-            ("Minari iterate_episodes (baseline)", "minari_iterate_steps_per_s"),
+            ("read ceiling (Minari iterate_episodes)", "minari_iterate_steps_per_s"),
             (f"BC training, CPU ({figures['bc_threads']} threads)", "bc_steps_per_s"),
             ("BC training, CUDA", "bc_cuda_steps_per_s")]
     for label, key in rows:
         if key in figures:
             print(f"{label:40s} {figures[key]:12,.0f}")
-    print(f"import / Minari iterate: {figures['import_ratio']:.2f}x")
+    print(f"import / read ceiling: {figures['import_ratio']:.2f}x")
 
 
 if __name__ == "__main__":

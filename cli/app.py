@@ -2,12 +2,25 @@
 
 from __future__ import annotations
 
+import sys
+
 import typer
 
 from mocapkit import __version__
 from mocapkit.cli import antgoal
 from mocapkit.cli import (
-    convert, d4rl, datasets, doctor, encode, humanoid, lowlevel, run, sample, train,
+    convert,
+    d4rl,
+    datasets,
+    doctor,
+    encode,
+    highlevel,
+    humanoid,
+    lowlevel,
+    plot,
+    run,
+    sample,
+    train,
 )
 
 app = typer.Typer(
@@ -43,12 +56,14 @@ app.command("merge")(convert.merge)
 app.command("inspect")(datasets.inspect)
 app.command("validate")(datasets.validate)
 app.command("export")(datasets.export)
+app.command("plot")(plot.plot)
 app.command("doctor")(doctor.doctor)
 app.add_typer(d4rl.app, name="d4rl")
 app.add_typer(train.app, name="train")
 train.app.command("lowlevel")(lowlevel.train_lowlevel)
 train.app.command("antgoal")(antgoal.train_antgoal)
 train.app.command("bc")(d4rl.train_bc)
+train.app.command("highlevel")(highlevel.train_highlevel)
 app.command("encode")(encode.encode)
 app.command("sample")(sample.sample)
 app.add_typer(run.app, name="run")
@@ -56,8 +71,22 @@ app.command("quickstart")(humanoid.quickstart)
 
 
 def main() -> None:
-    """Console-script entry point."""
-    app()
+    """Console-script entry point: OpenMP configured for the thread rule (`mocapkit.threads`),
+    Ctrl-C / SIGTERM stop any command within 2 s (`mocapkit.interrupts`)."""
+    from mocapkit import interrupts, threads
+
+    threads.configure_openmp()  # before anything imports torch
+    interrupts.install()
+    try:
+        app()
+        code = 0
+    except SystemExit as exit:
+        if exit.code is None or isinstance(exit.code, int):
+            code = exit.code or 0
+        else:
+            print(exit.code, file=sys.stderr)
+            code = 1
+    interrupts.exit_process(code)
 
 
 if __name__ == "__main__":

@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from mocapkit.cli.common import console, progress_bar, reports_errors
+
+from mocapkit.cli.common import command, console, progress_bar
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def encode(
     model: Path = typer.Option(..., "--model", "-m", help="Trained encoder run: a `train vae` "
                                "run (or an offline `train bc` run)."),
@@ -16,11 +17,11 @@ def encode(
                               "the VAE was trained on)."),
     out: Path = typer.Option(..., "--out", "-o", help="New latent dataset directory."),
     format: str = typer.Option("both", "--format", help="Shard format: h5, mcap or both."),
-    device: str = typer.Option("cpu", "--device", help="cpu (bit-reproducible), cuda or auto."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
     allow_other_data: bool = typer.Option(False, "--allow-other-data", help="Encode a dataset "
                                           "the VAE was not trained on (default: a provenance "
                                           "error)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
 ) -> None:
     """Encode every clip whole (model in eval mode) into a `latent` dataset: per frame the
     posterior mean and std (pre-tanh) and latent = tanh(mean), same clip ids and frame counts
@@ -34,9 +35,9 @@ def encode(
     from mocapkit.shards.dataset import Dataset
     from mocapkit.shards.writer import parse_formats
 
-    with progress_bar("encoding") as progress:
+    with progress_bar("encoding", "clips") as progress:
         path = encode_stage(model, data, out, formats=parse_formats(format), device=device,
-                            overwrite=overwrite, allow_other_data=allow_other_data,
+                            allow_other_data=allow_other_data,
                             progress=progress)
     latents = Dataset.open(path)
     console.print(f"encoded {len(latents.clips)} clips, {latents.manifest.total_frames:,} "

@@ -10,7 +10,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import console, parse_stages, reports_errors
+from mocapkit.cli.common import command, console, parse_stages
 from mocapkit.errors import UsageError
 from mocapkit.fileio import is_occupied
 
@@ -21,10 +21,10 @@ def _log(line: str) -> None:
     console.print(line, style="bold cyan", highlight=False, markup=False)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def run_humanoid(
-    sources: list[Path] = typer.Option(..., "--source", "-s", help="Motion files or folders "
-                                       "(AMC, AMASS .npz, dm_control .h5); repeatable."),
+    sources: list[Path] = typer.Argument(..., help="Motion files or folders (AMC, AMASS .npz, "
+                                         "dm_control .h5, or a converted dataset's h5)."),
     out: Path = typer.Option(..., "--out", "-o", help="Pipeline directory (created, or "
                              "continued when it exists)."),
     stages: str = typer.Option(None, "--stages", help="Comma-separated subset of convert, "
@@ -40,22 +40,23 @@ def run_humanoid(
     val_clips: str = typer.Option(None, "--val-clips", help="Validation clips / frame ranges "
                                   "for the VAE and the prior (ID or ID:START-END, comma-sep)."),
     workers: int = typer.Option(1, "--workers", "-j", min=1, help="Conversion processes."),
-    seed: int = typer.Option(0, "--seed"),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    seed: int = typer.Option(None, "--seed", help="Seed of every stage (default 0)."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
 ) -> None:
     """The humanoid pipeline: convert -> train vae -> encode -> train prior -> sample ->
     train lowlevel, resumably (finished stages with unchanged inputs are skipped; a killed
     training stage continues from its checkpoint). Trainers use the paper's settings unless
     overridden.
 
-    Example: mocapkit run humanoid --source ~/data/cmu --subset cmu_locomotion_small --out runs/h
+    Example: mocapkit run humanoid ~/data/cmu --subset cmu_locomotion_small --out runs/h
     """
     from mocapkit.pipelines import humanoid
 
     overrides = {"val_clips": val_clips} if val_clips else {}
     config = humanoid.HumanoidConfig(
         sources=[str(s) for s in sources], out=str(out), subset=subset, workers=workers,
-        seed=seed, device=device,
+        seed=seed or 0, device=device,
         vae={**overrides, **({"steps": vae_steps} if vae_steps else {})},
         prior={**overrides, **({"steps": prior_steps} if prior_steps else {})},
         lowlevel={"steps": lowlevel_steps} if lowlevel_steps else {})
@@ -63,12 +64,13 @@ def run_humanoid(
     print_outputs(out, outcomes)
 
 
-@reports_errors
+@command(writes=True, reads=True)
 def quickstart(
     out: Path = typer.Option(..., "--out", "-o", help="Output directory (created)."),
-    lowlevel: bool = typer.Option(False, "--lowlevel/--no-lowlevel", help="Also train a tiny "
-                                  "V-MPO low-level policy (a few more minutes)."),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+    lowlevel: bool = typer.Option(False, "--with-lowlevel/--without-lowlevel", help="Also train "
+                                  "a tiny V-MPO low-level policy (a few more minutes)."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
+                               "cuda."),
 ) -> None:
     """The whole pipeline on the bundled 10 s CMU clip (subject 01, trial 01) in a few CPU
     minutes: convert -> train vae -> encode -> train prior -> sample, with small step counts.
@@ -77,6 +79,13 @@ def quickstart(
 
     Example: mocapkit quickstart --out runs/quickstart
     """
+    from mocapkit.outputs import output_lock
+
+    with output_lock(out):
+        _quickstart(out, lowlevel, device)
+
+
+def _quickstart(out: Path, lowlevel: bool, device: str) -> None:
     from mocapkit.pipelines import humanoid
     from mocapkit.sources.cmu import bundled_clip
 
@@ -97,6 +106,7 @@ def quickstart(
     outcomes = humanoid.run(config, stages, log=_log)
     _print_dataset(out / "data")
     print_outputs(out, outcomes)
+    print_next_steps(out)
 
 
 def _print_dataset(data: Path) -> None:
@@ -121,6 +131,55 @@ def print_outputs(out: Path, outcomes) -> None:
             table.add_row(outcome.name, outcome.status, path, _figures(Path(path)))
     console.print(table)
     console.print(f"pipeline state: {out / 'pipeline.json'}; settings: {out / 'config.json'}")
+
+
+def print_next_steps(out: Path) -> None:
+    """The quickstart's pictures, what its numbers mean, and where to go from here."""
+    pictures = [out / stage / "curves.png" for stage in ("vae", "prior", "lowlevel")]
+    pictures = [p for p in pictures if p.is_file()]
+    samples = sorted((out / "samples" / "figures").glob("*.png"))
+    lines = ["[bold]pictures[/]"]
+    lines += [f"  learning curves   {p}" for p in pictures]
+    lines += [f"  samples           {p}" for p in samples]
+    lines.append(f"  any clip          mocapkit plot {out / 'data'} --out clip.png")
+    vae = _metrics(out / "vae")
+    prior = _metrics(out / "prior")
+    lines.append("[bold]what the numbers mean[/]")
+    if vae:
+        lines.append(
+            f"  VAE: validation MPJPE {vae.get('val_mpjpe_cm', float('nan')):.1f} cm (mean "
+            f"body-position error of the held-out last 2 s after encoding and decoding) after "
+            f"{vae.get('steps', 0):,} steps on one 10 s clip; examples/cmu_01_01.py trains "
+            "longer on a whole real clip (README: Benchmarks and examples), and "
+            "examples/cmu_multiclip.py on five trials validated on an unseen one.")
+    if prior:
+        lines.append(
+            f"  prior: validation NLL {prior.get('val_nll_per_dim', float('nan')):.2f} nats per "
+            "latent dimension against "
+            f"{prior.get('baseline_fitted_gaussian_nll_per_dim', float('nan')):.2f} for a "
+            "Gaussian fitted to the training latents (lower is better; below it, the prior "
+            "predicts the motion).")
+    mcap = sorted((out / "data").glob("*.mcap"))
+    lines += [
+        "[bold]next steps[/]",
+        f"  view the motion in Foxglove: open {mcap[0] if mcap else out / 'data'} (Foxglove app "
+        "or app.foxglove.dev, Open local file), add a 3D panel and set its display frame to "
+        "`world`: the topic /mocapkit/transforms (foxglove.FrameTransforms, a frame per body) "
+        "places the bodies of /mocapkit/scene (foxglove.SceneUpdate); the samples are in "
+        f"{out / 'samples'}; the raw frames of every array are on /mocapkit/frames.",
+        "  convert your own motion capture: mocapkit convert ~/cmu/subjects/01 --out "
+        "data/v2020 (CMU: the subject's .asf beside its .amc files; AMASS: .npz files or "
+        "folders; see datasets.md)",
+        "  train the whole pipeline on it: mocapkit run humanoid ~/cmu/subjects/01 --out "
+        "runs/mine --vae-steps 20000 --prior-steps 20000 (mocapkit run humanoid --help)",
+    ]
+    for line in lines:
+        console.print(line, highlight=False, soft_wrap=True)
+
+
+def _metrics(run: Path) -> dict:
+    path = run / "metrics.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _figures(path: Path) -> str:

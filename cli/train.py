@@ -14,7 +14,7 @@ from typing import Any, Callable
 import typer
 from rich.table import Table
 
-from mocapkit.cli.common import console, reports_errors
+from mocapkit.cli.common import command, console
 from mocapkit.errors import UsageError
 
 app = typer.Typer(
@@ -33,8 +33,9 @@ RESUME = typer.Option(None, "--resume", help="RUN: continue that run exactly fro
 STEPS = typer.Option(None, "--steps", min=1, help="Optimiser steps in total.")
 BATCH_SIZE = typer.Option(None, "--batch-size", min=1, help="Windows per step and process.")
 LR = typer.Option(None, "--lr", min=0.0, help="Adam learning rate (after the linear warm-up).")
-SEED = typer.Option(None, "--seed", help="Seed of initialisation, batches and noise.")
-DEVICE = typer.Option(None, "--device", help="auto (CUDA when available), cpu or cuda.")
+SEED = typer.Option(None, "--seed", help="Seed of initialization, batches and noise (default 0; "
+                    "--resume keeps the run's).")
+DEVICE = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda.")
 VAL_CLIPS = typer.Option(None, "--val-clips", help="Validation frames: comma-separated ID or "
                          "ID:START-END (0-based, END exclusive); default a deterministic 10 % "
                          "(whole clips when there are >= 10, else each clip's last 10 %).")
@@ -44,7 +45,12 @@ CHECKPOINT_EVERY = typer.Option(None, "--checkpoint-every", min=1,
 EVAL_EVERY = typer.Option(None, "--eval-every", min=0, help="Steps between validation passes "
                           "logged to log.csv (0: at the end only).")
 LOG_EVERY = typer.Option(None, "--log-every", min=1, help="Steps between log.csv rows.")
-WORKERS = typer.Option(None, "--workers", min=0, help="DataLoader worker processes.")
+WORKERS = typer.Option(None, "--loader-workers", min=0, help="DataLoader worker processes "
+                       "(default 0: batches are made in the training process).")
+KEEP_CHECKPOINTS = typer.Option(None, "--keep-checkpoints", min=0, help="Step checkpoints kept "
+                                "besides final.pt (default 2; the newest are kept).")
+THREADS = typer.Option(None, "--threads", min=0, help="torch threads per process (0: by the "
+                       "work's size and the CPUs other processes keep busy; see README).")
 
 
 def resolve_run(out: Path | None, resume: Path | None) -> tuple[Path, bool]:
@@ -87,7 +93,7 @@ def print_metrics(run: Path, metrics: dict[str, Any]) -> None:
 
 
 @app.command("vae")
-@reports_errors
+@command(writes=True, reads=True)
 def vae(
     data: Path = typer.Option(None, "--data", help="Motion dataset (from `mocapkit convert`)."),
     out: Path = OUT, resume: Path = RESUME, steps: int = STEPS, batch_size: int = BATCH_SIZE,
@@ -103,6 +109,7 @@ def vae(
                                     "(paper: 0.2)."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
+    keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
 ) -> None:
     """Train the convolutional motion VAE (forward-kinematics loss) on a V2020 dataset.
 
@@ -123,14 +130,15 @@ def vae(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, window=window, warmup_steps=warmup_steps,
         checkpoint_every=checkpoint_every, eval_every=eval_every, log_every=log_every,
-        num_workers=workers, **{"model.latent_dim": latent_dim, "model.kl_weight": kl_weight,
+        num_workers=workers, keep_checkpoints=keep_checkpoints, threads=threads,
+        **{"model.latent_dim": latent_dim, "model.kl_weight": kl_weight,
                                 "model.channels": channels, "model.num_res_blocks": res_blocks})
     run_trainer(lambda ctx: train_vae_stage(data, run, config, resume=resumed, ctx=ctx), run,
                 config.device)
 
 
 @app.command("prior")
-@reports_errors
+@command(writes=True, reads=True)
 def prior(
     latents: Path = typer.Option(None, "--latents", help="Latent dataset (from `mocapkit "
                                  "encode`)."),
@@ -144,6 +152,7 @@ def prior(
                                          help="Entropy bonus weight."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
+    keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
 ) -> None:
     """Train the causal Transformer mixture prior on an encoded-latent dataset.
 
@@ -171,6 +180,7 @@ def prior(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
         val_clips=val_clips, warmup_steps=warmup_steps, checkpoint_every=checkpoint_every,
         eval_every=eval_every, log_every=log_every, num_workers=workers,
+        keep_checkpoints=keep_checkpoints, threads=threads,
         **{"model.seq_len": seq_len, "model.num_layers": layers, "model.d_model": d_model,
            "model.num_components": components, "model.entropy_weight": entropy_weight})
     run_trainer(lambda ctx: train_prior_stage(latents, run, config, resume=resumed, ctx=ctx),

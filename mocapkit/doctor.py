@@ -22,15 +22,22 @@ from typing import Callable
 
 import numpy as np
 
+from mocapkit.offline.envs import ANTMAZE_ENV, KITCHEN_ENV, make_env
+
 PACKAGES = (
     ("torch", "torch"), ("mujoco", "mujoco"), ("dm_control", "dm_control"),
     ("protobuf", "google.protobuf"), ("h5py", "h5py"), ("mcap", "mcap"),
     ("minari", "minari"), ("gymnasium", "gymnasium"), ("gymnasium-robotics", "gymnasium_robotics"),
     ("numpy", "numpy"), ("scipy", "scipy"),
     ("foxglove-schemas-protobuf", "foxglove_schemas_protobuf"),
+    ("matplotlib", "matplotlib"), ("typer", "typer"), ("rich", "rich"),
 )
-KITCHEN_TASKS = ("microwave", "kettle", "bottom burner", "light switch")
-ANTMAZE_ENV = "AntMaze_Medium_Diverse_GR-v4"
+OPTIONAL_PACKAGES = (
+    ("tensorboard", "tensorboard", "TensorBoard events in RUN/tensorboard (pip install "
+                                   "tensorboard)"),
+    ("jax", "jax", "only for the Minari DataCollector oracle test (pip install jax)"),
+)
+"""(label, module, what it adds): reported, never required."""
 
 
 @dataclass
@@ -54,6 +61,13 @@ def _version(module_name: str) -> str:
     return str(version)
 
 
+@contextlib.contextmanager
+def _quiet():
+    """Swallow import-time notices (gymnasium-robotics prints one about Adroit on stderr)."""
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        yield
+
+
 def check_imports() -> list[CheckResult]:
     results = [CheckResult("python", True, platform.python_version())]
     for label, module_name in PACKAGES:
@@ -63,6 +77,14 @@ def check_imports() -> list[CheckResult]:
             results.append(CheckResult(label, True, version))
         except Exception as err:  # any import failure is the finding
             results.append(CheckResult(label, False, f"{type(err).__name__}: {err}"))
+    for label, module_name, adds in OPTIONAL_PACKAGES:
+        try:
+            with _quiet():
+                detail = f"{_version(module_name)} (optional: {adds})"
+            ok = True
+        except Exception:  # absent is fine: optional
+            detail, ok = f"not installed (optional: {adds})", False
+        results.append(CheckResult(f"{label} (optional)", ok, detail, required=False))
     return results
 
 
@@ -122,26 +144,9 @@ def _dm_control_tracking() -> str:
             f"reset + step, reward {float(timestep.reward):.3f}")
 
 
-@contextlib.contextmanager
-def _quiet():
-    """Swallow import-time notices (gymnasium-robotics prints one about Adroit on stderr)."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        yield
-
-
-def import_gymnasium_robotics():
-    """`gymnasium` with gymnasium-robotics' environments registered, quietly."""
-    import gymnasium as gym
-
-    with _quiet():
-        import gymnasium_robotics
-    gym.register_envs(gymnasium_robotics)
-    return gym
-
-
-def _gym_step(env_id: str, **kwargs) -> str:
-    gym = import_gymnasium_robotics()
-    env = gym.make(env_id, **kwargs)
+def _gym_step(env_id: str) -> str:
+    """Build ``env_id`` as mocapkit does (`offline.envs.make_env`), reset and step it."""
+    env = make_env(env_id)
     try:
         observation, _ = env.reset(seed=0)
         env.action_space.seed(0)
@@ -157,13 +162,11 @@ def check_dm_control() -> CheckResult:
 
 
 def check_kitchen() -> CheckResult:
-    return _guarded("FrankaKitchen-v1", lambda: _gym_step(
-        "FrankaKitchen-v1", tasks_to_complete=list(KITCHEN_TASKS)))
+    return _guarded(KITCHEN_ENV, lambda: _gym_step(KITCHEN_ENV))
 
 
 def check_antmaze() -> CheckResult:
-    return _guarded(ANTMAZE_ENV, lambda: _gym_step(
-        ANTMAZE_ENV, continuing_task=True, reset_target=False))
+    return _guarded(ANTMAZE_ENV, lambda: _gym_step(ANTMAZE_ENV))
 
 
 def check_minari_datasets() -> CheckResult:
@@ -184,7 +187,7 @@ def run_all() -> list[CheckResult]:
     """Every check, in display order."""
     results = check_imports()
     results.append(check_torch())
-    if all(r.ok for r in results):
+    if all(r.ok for r in results if r.required):
         results += [check_dm_control(), check_kitchen(), check_antmaze()]
     results.append(check_minari_datasets())
     return results

@@ -9,7 +9,7 @@ pipeline call; paths are resolved to absolute ones before they are recorded.
   sample_stage(SampleConfig)                prior + VAE + dataset -> a `motion` dataset of
                                             continuations of a real clip
 
-Provenance (sha256 hashes, `mocapkit.train.provenance`): a VAE checkpoint records its dataset's
+Provenance (sha256 hashes, `mocapkit.provenance`): a VAE checkpoint records its dataset's
 manifest; a latent dataset records its source dataset's manifest and the encoder checkpoint; a
 prior checkpoint records the latents' manifest and both of those; samples record all three and
 the prior checkpoint. Stages refuse inputs whose records disagree (`ProvenanceError`).
@@ -20,27 +20,29 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
+from mocapkit import provenance
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.data.windows import MotionWindows, Segment
-from mocapkit.errors import ProvenanceError, UsageError
-from mocapkit.fileio import is_occupied, read_json
+from mocapkit.errors import InputError, ProvenanceError, UsageError
+from mocapkit.fileio import is_occupied
+from mocapkit.kinematics.vae_features import feature_statistics
 from mocapkit.models.prior import PriorConfig, offline_prior_config
-from mocapkit.models.vae import FEATURES_KEY
+from mocapkit.models.vae import VAE_FEATURES_KEY
+from mocapkit.outputs import writes
+from mocapkit.plots.motion import MotionView
+from mocapkit.runs import load_run, read_run_config, run_kind
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
-from mocapkit.train import provenance
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
-from mocapkit.train.distributed import DistContext, setup_distributed
-from mocapkit.train.run_dir import RunDir
+from mocapkit.train.distributed import DistContext
 from mocapkit.train.splits import split_frames
-
-if TYPE_CHECKING:
-    from mocapkit.train.trainers import TrainedModel
+from mocapkit.train.trainer import TrainedRun, train
+from mocapkit.train.trainers import PriorData, VAEData, fit_prior, fit_vae
 
 Progress = Callable[[int, int], None]
 
@@ -54,6 +56,8 @@ def open_dataset(path: str | Path, kind: str, what: str) -> Dataset:
                          "not a single shard")
     if dataset.kind != kind:
         raise UsageError(f"{what} {path} is a {dataset.kind} dataset, expected {kind}")
+    if not dataset.clips:
+        raise InputError(dataset.root, "the dataset holds no clips")
     return dataset
 
 
@@ -100,64 +104,58 @@ def _run_provenance_check(recorded: dict[str, str], actual: dict[str, str], what
 
 
 # -- train vae ----------------------------------------------------------------------------------
+@writes("out")
 def train_vae_stage(data: str | Path | None, out: str | Path, config: VAETrainConfig,
-                    resume: bool = False, *, progress: bool = True,
-                    ctx: DistContext | None = None) -> dict[str, Any]:
+                    resume: bool = False, *, ctx: DistContext | None = None) -> dict[str, Any]:
     """Train the motion VAE on the train segments of ``data`` (``config.val_clips`` split).
 
     Windows of ``config.window`` frames (every frame an anchor, padded and masked at segment
-    ends) normalised with the manifest statistics; metrics on whole train / validation
-    segments. ``data`` may be None with ``resume`` (``config.data`` is used). Returns the
+    ends) normalized with the statistics of the training segments (``normalization``
+    ``train-split``; ``dataset``: the manifest's, as runs before it); metrics on whole train /
+    validation segments. ``data`` may be None with ``resume`` (``config.data`` is used). Returns the
     metrics of RUN/metrics.json (rank 0; {} on other ranks). The process group of a torchrun
     launch is joined, not torn down.
     """
     data_path = input_path(data, config.data if resume else None,
                             "--data is required (--resume RUN alone reads it from the run)")
     dataset = open_dataset(data_path, "motion", "--data")
-    if FEATURES_KEY not in [spec.name for spec in dataset.features]:
-        raise UsageError(f"--data {data_path}: no {FEATURES_KEY} feature (convert it again "
+    if VAE_FEATURES_KEY not in [spec.name for spec in dataset.features]:
+        raise UsageError(f"--data {data_path}: no {VAE_FEATURES_KEY} feature (convert it again "
                          "with this mocapkit)")
     config = dataclasses.replace(config, data=str(data_path))
     train_segments, val_segments = split_segments(dataset, config.val_clips)
-    windows = MotionWindows(dataset, [FEATURES_KEY], config.window, segments=train_segments)
-    mean, std = windows.mean[FEATURES_KEY], windows.std[FEATURES_KEY]
+    statistics = {}
+    if config.normalization == "train-split":  # validation frames stay unseen
+        statistics[VAE_FEATURES_KEY] = feature_statistics(np.concatenate(
+            segment_arrays(dataset, train_segments, VAE_FEATURES_KEY)))
+    windows = MotionWindows(dataset, [VAE_FEATURES_KEY], config.window, segments=train_segments,
+                            statistics=statistics)
+    mean, std = windows.mean[VAE_FEATURES_KEY], windows.std[VAE_FEATURES_KEY]
 
-    def normalised(segments: Sequence[Segment]) -> list[torch.Tensor]:
+    def normalized(segments: Sequence[Segment]) -> list[torch.Tensor]:
         return [torch.from_numpy((x - mean) / std)
-                for x in segment_arrays(dataset, segments, FEATURES_KEY)]
+                for x in segment_arrays(dataset, segments, VAE_FEATURES_KEY)]
 
-    from mocapkit.train.trainers import train_vae
-
-    return train_vae(config, windows, out, feature_mean=torch.from_numpy(mean),
-                     feature_std=torch.from_numpy(std), train_clips=normalised(train_segments),
-                     val_clips=normalised(val_segments),
-                     provenance={provenance.DATA_MANIFEST: dataset.manifest_sha256},
-                     resume=resume, progress=progress,
-                     ctx=ctx or setup_distributed(config.device))
+    data = VAEData(windows, torch.from_numpy(mean), torch.from_numpy(std),
+                   train_clips=normalized(train_segments), val_clips=normalized(val_segments),
+                   provenance={provenance.DATA_MANIFEST: dataset.manifest_sha256})
+    return train(fit_vae, config, data, out, resume=resume, ctx=ctx)
 
 
 # -- encode -------------------------------------------------------------------------------------
-def run_kind(run: str | Path) -> str:
-    """The ``kind`` of a run directory's config.json (``vae``, ``prior``, ``bc``, ...)."""
-    path = Path(run) / "config.json"
-    if not path.is_file():
-        raise UsageError(f"{run}: not a run directory (no config.json)")
-    return str(read_json(path).get("kind"))
-
-
-def check_new_output(out: Path, overwrite: bool, inputs: Sequence[Path]) -> None:
-    """Refuse an existing non-empty ``out`` (unless ``overwrite``) and an ``out`` that is one
-    of the inputs."""
+def check_new_output(out: Path, inputs: Sequence[Path]) -> None:
+    """Refuse an existing non-empty ``out`` and an ``out`` that is one of the inputs."""
     for path in inputs:
         if out.resolve() == Path(path).resolve():
             raise UsageError(f"--out {out} is an input of this command")
-    if is_occupied(out) and not overwrite:
-        raise UsageError(f"--out {out} exists and is not empty: choose another --out or pass "
-                         "--overwrite")
+    if is_occupied(out):
+        raise UsageError(f"--out {out} exists and is not empty: choose another --out (or "
+                         "delete it)")
 
 
+@writes("out")
 def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path, *,
-                 formats: Sequence[str] = FORMATS, device: str = "cpu", overwrite: bool = False,
+                 formats: Sequence[str] = FORMATS, device: str = "auto",
                  allow_other_data: bool = False, progress: Progress | None = None) -> Path:
     """Encode ``data`` with the model of ``model_run`` into a latent dataset at ``out``.
 
@@ -167,28 +165,24 @@ def encode_stage(model_run: str | Path, data: str | Path | None, out: str | Path
     `mocapkit.offline.encode.encode_offline`. Returns ``out``.
     """
     from mocapkit.train.distributed import resolve_device
-    from mocapkit.train.trainers import load_trained
 
     run, out = Path(model_run).resolve(), Path(out)
     kind = run_kind(run)
-    if kind not in ("vae", "bc"):
-        raise UsageError(f"--model {run} is a {kind} run; encode takes a vae or bc run")
     torch_device = resolve_device(device)
+    trained = load_run(run, torch_device, expect=("vae", "bc"), flag="--model ")
     if kind == "bc":
         from mocapkit.offline.encode import encode_offline
 
         if data is None:
             raise UsageError("--data is required with an offline (bc) encoder")
         dataset = open_dataset(data, "offline", "--data")
-        check_new_output(out, overwrite, [dataset.root, run])
-        encode_offline(load_trained(run, torch_device), dataset, out, formats=tuple(formats),
-                       progress=progress)
+        check_new_output(out, [dataset.root, run])
+        encode_offline(trained, dataset, out, formats=tuple(formats), progress=progress)
         return out
-    trained = load_trained(run, torch_device)
     data = input_path(data, trained.config.data,
                        f"--data is required: {run} does not record its training dataset")
     dataset = open_dataset(data, "motion", "--data")
-    check_new_output(out, overwrite, [dataset.root, run])
+    check_new_output(out, [dataset.root, run])
     if not allow_other_data:
         try:
             _run_provenance_check(trained.provenance,
@@ -221,12 +215,12 @@ def default_prior_config(latents: str | Path | Dataset) -> PriorTrainConfig:
     return PriorTrainConfig(model=model)
 
 
+@writes("out")
 def train_prior_stage(latents: str | Path | None, out: str | Path, config: PriorTrainConfig,
-                      resume: bool = False, *, progress: bool = True,
-                      ctx: DistContext | None = None) -> dict[str, Any]:
+                      resume: bool = False, *, ctx: DistContext | None = None) -> dict[str, Any]:
     """Train the latent prior on the train segments of ``latents`` (``config.val_clips``).
 
-    Windows of ``seq_len + 1`` frames of (mean, std), unnormalised (context sampled from
+    Windows of ``seq_len + 1`` frames of (mean, std), unnormalized (context sampled from
     q(z|x), targets tanh(mean)); validation windows every ``seq_len`` frames over the
     validation segments (each target frame predicted once). Returns RUN/metrics.json's figures
     (rank 0): ``val_nll_per_dim`` and the two baselines on the same targets.
@@ -248,12 +242,8 @@ def train_prior_stage(latents: str | Path | None, out: str | Path, config: Prior
                    if val_segments else None)
     train_means = torch.from_numpy(np.concatenate(segment_arrays(dataset, train_segments,
                                                                  "mean")))
-    from mocapkit.train.trainers import train_prior
-
-    return train_prior(config, windows, out, train_latent_means=train_means,
-                       val_windows=val_windows, provenance=provenance_of_latents(dataset),
-                       resume=resume, progress=progress,
-                       ctx=ctx or setup_distributed(config.device))
+    data = PriorData(windows, train_means, val_windows, provenance_of_latents(dataset))
+    return train(fit_prior, config, data, out, resume=resume, ctx=ctx)
 
 
 # -- sample -------------------------------------------------------------------------------------
@@ -272,7 +262,7 @@ class SampleConfig:
     seed: int = 0
     context_frames: int | None = None  # frames before FRAME encoded; default the prior's seq_len
     include_context: bool = True  # write the real context frames before each continuation
-    device: str = "cpu"
+    device: str = "auto"
     formats: tuple[str, ...] = FORMATS
 
 
@@ -280,7 +270,7 @@ def parse_context(spec: str) -> tuple[str, int]:
     """``"CLIP_ID:FRAME"`` -> (clip id, frame)."""
     clip_id, sep, frame = spec.rpartition(":")
     if not sep or not clip_id or not frame.isdigit():
-        raise UsageError(f"--context {spec!r}: expected CLIP_ID:FRAME (e.g. CMU_001_01:300)")
+        raise UsageError(f"--from {spec!r}: expected CLIP_ID:FRAME (e.g. CMU_001_01:300)")
     return clip_id, int(frame)
 
 
@@ -298,9 +288,7 @@ def resolve_sample_config(config: SampleConfig) -> SampleConfig:
     """Absolute paths, ``vae`` / ``data`` from the prior's latents when not given, and
     ``context_frames`` from the prior's ``seq_len``."""
     prior_run = Path(config.prior).resolve()
-    if run_kind(prior_run) != "prior":
-        raise UsageError(f"--prior {prior_run} is a {run_kind(prior_run)} run, not a prior")
-    prior_config = RunDir(prior_run).read_config(PriorTrainConfig)
+    prior_config = read_run_config(prior_run, expect="prior", flag="--prior ")
     vae = config.vae or _recorded_input(prior_config.latents, "encoder_run", "--vae",
                                         str(prior_run))
     data = config.data or _recorded_input(prior_config.latents, "source_dataset", "--data",
@@ -317,7 +305,7 @@ def resolve_sample_config(config: SampleConfig) -> SampleConfig:
                                context_frames=context_frames, formats=tuple(config.formats))
 
 
-def check_sample_provenance(prior: TrainedModel, vae: TrainedModel, dataset: Dataset,
+def check_sample_provenance(prior: TrainedRun, vae: TrainedRun, dataset: Dataset,
                             prior_run: str, vae_run: str) -> None:
     """The prior must be trained on latents of this VAE, encoding this dataset."""
     _run_provenance_check(prior.provenance,
@@ -331,47 +319,44 @@ def check_sample_provenance(prior: TrainedModel, vae: TrainedModel, dataset: Dat
                               f"latents, VAE {vae_run} has {vae.config.model.latent_dim}")
 
 
-def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
+@writes("config.out")
+def sample_stage(config: SampleConfig) -> Path:
     """Continue a real clip with the prior, decode with the VAE and write the continuations as
     a V2020 `motion` dataset at ``config.out``: clip ``<CLIP>_from<FRAME>_sample<k>`` holds the
     context (``include_context``: the real frames FRAME - C .. FRAME - 1) then
     ``round(seconds / dt)`` generated frames; its report has the plausibility figures of the
     generated frames (`kinematics.plausibility`) and ``context_frames``. Returns the path."""
     from mocapkit.clip import Clip
-    from mocapkit.kinematics import features as kinematic_features
-    from mocapkit.kinematics import v2020
-    from mocapkit.kinematics.features import BodyKinematics
+    from mocapkit.kinematics import motion_arrays, v2020
+    from mocapkit.kinematics.motion_arrays import BodyKinematics
     from mocapkit.kinematics.plausibility import plausibility
     from mocapkit.models.continuation import continue_motion
     from mocapkit.shards.writer import DatasetWriter
     from mocapkit.train.distributed import resolve_device
-    from mocapkit.train.trainers import load_trained
 
     config = resolve_sample_config(config)
     device = resolve_device(config.device)
-    prior = load_trained(config.prior, device)
-    if run_kind(config.vae) != "vae":
-        raise UsageError(f"--vae {config.vae} is a {run_kind(config.vae)} run, not a VAE")
-    vae = load_trained(config.vae, device)
+    prior = load_run(config.prior, device, expect="prior", flag="--prior ")
+    vae = load_run(config.vae, device, expect="vae", flag="--vae ")
     dataset = open_dataset(config.data, "motion", "--data")
     latents = prior.config.latents
     if latents and (Path(latents) / "manifest.json").is_file():
         check_encodes(Dataset.open(latents), dataset)
     check_sample_provenance(prior, vae, dataset, config.prior, config.vae)
     out = Path(config.out)
-    check_new_output(out, overwrite, [dataset.root, Path(config.prior), Path(config.vae)])
+    check_new_output(out, [dataset.root, Path(config.prior), Path(config.vae)])
 
     clip_id, frame = parse_context(config.context)
     if clip_id not in dataset.clip_ids:
-        raise UsageError(f"--context {config.context}: no clip {clip_id} in {dataset.root}")
+        raise UsageError(f"--from {config.context}: no clip {clip_id} in {dataset.root}")
     entry = dataset.manifest.clip(clip_id)
     if not 1 <= frame <= entry.frames:
-        raise UsageError(f"--context {config.context}: FRAME must be 1..{entry.frames}")
+        raise UsageError(f"--from {config.context}: FRAME must be 1..{entry.frames}")
     if abs(entry.dt - vae.config.model.dt) > 1e-9:
         raise ProvenanceError(f"clip {clip_id} has dt {entry.dt} s, VAE {config.vae} "
                               f"{vae.config.model.dt} s")
     start = max(0, frame - config.context_frames)
-    features = dataset.read_clip(clip_id, [FEATURES_KEY]).arrays[FEATURES_KEY][start:frame]
+    features = dataset.read_clip(clip_id, [VAE_FEATURES_KEY]).arrays[VAE_FEATURES_KEY][start:frame]
     source_clip = dataset.read_clip(clip_id, ["qpos"], full_precision=True)
     context_qpos = source_clip.arrays["qpos"][start:frame]
     steps = max(1, round(config.seconds / entry.dt))
@@ -384,23 +369,50 @@ def sample_stage(config: SampleConfig, overwrite: bool = False) -> Path:
                          provenance.DATA_MANIFEST: dataset.manifest_sha256 or ""}
     settings = {k: list(v) if isinstance(v, tuple) else v
                 for k, v in dataclasses.asdict(config).items()}
-    with DatasetWriter(out, "motion", kinematic_features.MOTION_FEATURES,
+    views = []
+    with DatasetWriter(out, "motion", motion_arrays.MOTION_ARRAYS,
                        formats=config.formats, config={"sample": settings},
                        provenance=sample_provenance) as writer:
         for k, generated in enumerate(continuations):
             head = context_qpos if config.include_context else context_qpos[:0]
             qpos = np.concatenate((head, generated))
-            kinematics = kinematic_features.body_kinematics(model, qpos)
-            arrays = kinematic_features.compute_features(qpos, entry.dt, model,
+            kinematics = motion_arrays.body_kinematics(model, qpos)
+            arrays = motion_arrays.motion_arrays(qpos, entry.dt, model,
                                                          kinematics=kinematics)
             tail = slice(len(head), None)
             report = plausibility(qpos[tail], entry.dt, model, BodyKinematics(
                 model, kinematics.xpos[tail], kinematics.xquat[tail], kinematics.xipos[tail]))
             report.update(context_frames=len(head), continuation_frames=steps, sample_index=k)
+            sample_id = f"{clip_id}_from{frame}_sample{k:02d}"
             writer.add(Clip(
-                f"{clip_id}_from{frame}_sample{k:02d}", entry.dt, arrays,
+                sample_id, entry.dt, arrays,
                 source={"path": entry.source.get("path"), "format": "sample",
                         "context_clip": clip_id, "context_start": start, "context_end": frame,
                         "temperature": config.temperature, "seed": config.seed},
                 report=report, license=entry.license, citation=entry.citation))
+            views.append(MotionView.of_arrays(sample_id, arrays, entry.dt, len(head)))
+    real = dataset.read_clip(clip_id, ["position", "quaternion", "body_positions"])
+    first = start if config.include_context else frame
+    real_view = MotionView.of_arrays(
+        f"{clip_id} (real)", {k: v[first:frame + steps] for k, v in real.arrays.items()},
+        entry.dt)
+    write_sample_figures(out, views, real_view)
     return out
+
+
+FIGURES_DIR = "figures"
+
+
+def write_sample_figures(out: Path, views: Sequence[MotionView], real: MotionView
+                         ) -> list[Path]:
+    """Per sample, ``OUT/figures/<sample>_paths.png`` (its root path from above beside the real
+    clip's over the same frames) and ``OUT/figures/<sample>_filmstrip.png``."""
+    from mocapkit.plots.motion import plot_filmstrip, plot_root_paths
+
+    folder = Path(out) / FIGURES_DIR
+    folder.mkdir(exist_ok=True)
+    written = []
+    for view in views:
+        written.append(plot_root_paths([real, view], folder / f"{view.label}_paths.png"))
+        written.append(plot_filmstrip(view, folder / f"{view.label}_filmstrip.png"))
+    return written

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -12,9 +13,11 @@ from typer.testing import CliRunner
 from mocapkit import __version__
 from mocapkit.cli.app import app
 
+from conftest import REPO
+
 runner = CliRunner()
 COMMANDS = ("convert", "merge", "inspect", "validate", "export", "doctor", "train", "encode",
-            "sample", "d4rl", "run", "quickstart")
+            "sample", "d4rl", "run", "quickstart", "plot")
 
 
 def test_version():
@@ -75,6 +78,55 @@ def test_package_data_is_installed():
     assert len(subsets.joinpath("cmu_locomotion_small.txt").read_text().split()) == 212
 
 
+def test_every_package_is_installed():
+    """pyproject.toml lists every package folder (a missing one breaks `pip install .` only)."""
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "packages"])
+    folders = {"mocapkit." + ".".join(p.parent.relative_to(REPO / "mocapkit").parts)
+               for p in (REPO / "mocapkit").rglob("__init__.py")}
+    folders = {f.rstrip(".") for f in folders} | {"mocapkit.cli", "mocapkit.pipelines"}
+    assert folders == listed
+
+
+@pytest.mark.slow
+def test_the_tests_run_against_a_plain_install(tmp_path):
+    """`pip install .` (not editable), then `python -m pytest` from the repository: the tests
+    collect and import the installed package (whose mocapkit.cli / .pipelines the source
+    folder does not hold)."""
+    import shutil
+    import site
+
+    copy = tmp_path / "repo"
+    shutil.copytree(REPO, copy, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "*.egg-info", "build", "__pycache__", ".ruff_cache", ".pytest_cache",
+        "runs"))
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages",
+                    str(venv)], check=True)
+    packages = next((venv / "lib").glob("python*/site-packages"))
+    (packages / "this-environment.pth").write_text("\n".join(site.getsitepackages()) + "\n")
+    python = str(venv / "bin" / "python")
+    subprocess.run([sys.executable, "-m", "pip", "--python", python, "install", "--no-deps",
+                    "--no-build-isolation", "--no-index", "-q", str(copy)], check=True,
+                   capture_output=True)
+    collected = subprocess.run([python, "-m", "pytest", "--collect-only", "-q", "-m",
+                                "slow or not slow", "-p", "no:cacheprovider"], cwd=copy,
+                               capture_output=True, text=True)
+    assert collected.returncode == 0, collected.stdout[-3000:]
+    count = int(re.search(r"(\d+) tests collected", collected.stdout).group(1))
+    assert count > 300 and "ERROR" not in collected.stdout
+    which = subprocess.run([python, "-c", "import sys; sys.path.remove(''); import mocapkit.cli, "
+                            "mocapkit.pipelines; print(mocapkit.cli.__file__)"], cwd=copy,
+                           capture_output=True, text=True, check=True)
+    assert str(packages) in which.stdout
+    ran = subprocess.run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          "tests/test_cli.py", "-k", "version or generic_names"], cwd=copy,
+                         capture_output=True, text=True)
+    assert ran.returncode == 0, ran.stdout[-3000:]
+
+
 @pytest.fixture(scope="module")
 def doctor_report():
     completed = subprocess.run([sys.executable, "-m", "mocapkit.cli.app", "doctor", "--json"],
@@ -107,3 +159,54 @@ def test_doctor_reports_a_failing_check():
 
     result = doctor._guarded("probe", broken)
     assert not result.ok and "RuntimeError: simulated break" in result.detail
+
+
+def _leaf_commands():
+    """(path, click command) of every leaf command."""
+    import typer
+
+    def walk(group, prefix=()):
+        for name, command in group.commands.items():
+            if hasattr(command, "commands"):
+                yield from walk(command, prefix + (name,))
+            else:
+                yield prefix + (name,), command
+    return list(walk(typer.main.get_command(app)))
+
+
+def test_one_flag_vocabulary():
+    """Same long name = same type and default (required options aside) in every command; one
+    short alias = one long name; every flag used by several commands has a row in the README's
+    flag table."""
+    from collections import defaultdict
+
+    from typer.core import TyperArgument
+
+    types, defaults, shorts, users = (defaultdict(set) for _ in range(4))
+    for path, command in _leaf_commands():
+        for param in command.params:
+            if isinstance(param, TyperArgument):
+                continue
+            long = next(o for o in param.opts + param.secondary_opts if o.startswith("--"))
+            users[long].add(path)
+            types[long].add(param.bare_type())
+            if not param.required:
+                defaults[long].add(repr(param.default))
+            for short in (o for o in param.opts if not o.startswith("--")):
+                shorts[short].add(long)
+    assert {k: v for k, v in types.items() if len(v) > 1} == {}
+    assert {k: v for k, v in defaults.items() if len(v) > 1} == {}
+    assert {k: v for k, v in shorts.items() if len(v) > 1} == {}
+    readme = (REPO / "README.md").read_text()
+    shared = sorted(name for name, paths in users.items() if len(paths) > 1)
+    missing = [name for name in shared if f"| `{name}" not in readme]
+    assert not missing, f"flags shared by several commands without a README row: {missing}"
+
+
+def test_every_command_has_a_readme_row_and_help_keeps_its_placeholders():
+    readme = (REPO / "README.md").read_text()
+    for path, command in _leaf_commands():
+        assert f"| `mocapkit {' '.join(path)}" in readme, f"no README row for {path}"
+        texts = [command.help or ""] + [getattr(p, "help", "") or "" for p in command.params]
+        # markdown help rendering drops <...> as HTML: placeholders are written in capitals
+        assert not [t for t in texts if re.search(r"<[A-Za-z][^<>]*>", t)], path

@@ -11,18 +11,60 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import shared_file
 from scipy.spatial.transform import Rotation
 
 from mocapkit.errors import InputError
-from mocapkit.kinematics import features, v2020
-from mocapkit.retarget import ground
+from mocapkit.kinematics import ground, motion_arrays, v2020
 from mocapkit.retarget.cmu import Y_UP_TO_Z_UP, retarget_cmu
 from mocapkit.sources import cmu
 from mocapkit.sources.base import CMU_CITATION, CMU_LICENSE
 
+from conftest import shared_file
+
 BUNDLED_AMC, BUNDLED_ASF = cmu.bundled_clip()
 UNIT_M = 0.0254 / 0.45
+
+
+def bone_rotations(skeleton, motion) -> dict[str, Rotation]:
+    """Per bone (and ``"root"``), its world-aligned rotation W (N frames) in the ASF's global
+    frame: W(root) = C·M·C⁻¹ of the root channels, W(b) = W(parent)·C_b·M_b·C_b⁻¹."""
+    index = motion.column_index()
+    num_frames = motion.num_frames
+
+    def local(bone: str) -> Rotation:
+        dofs = [d for d in skeleton.channels(bone)
+                if d in cmu.ROTATION_DOFS and f"{bone}.{d}" in index]
+        if not dofs:
+            return Rotation.identity(num_frames)
+        angles = motion.values[:, [index[f"{bone}.{d}"] for d in dofs]]
+        moved = Rotation.from_euler("".join(d[1] for d in dofs), angles, degrees=motion.degrees)
+        axis = Rotation.from_matrix(skeleton.axis_matrix(bone))
+        return axis * moved * axis.inv()
+
+    world = {"root": local("root")}
+    for bone in skeleton.topological_order():
+        world[bone] = world[skeleton.bones[bone].parent] * local(bone)
+    return world
+
+
+def bone_end_positions(skeleton, motion) -> dict[str, np.ndarray]:
+    """The ASF's own forward kinematics, the oracle of the limb-direction tests: per bone the
+    (N, 3) world position of its end point, metres, in the ASF's global frame (Y up);
+    ``"root"``: the root position. A bone starts where its parent ends; its end is start +
+    W(b)·direction·length."""
+    index = motion.column_index()
+    translation = np.zeros((motion.num_frames, 3))
+    for axis, name in enumerate(("tx", "ty", "tz")):
+        if f"root.{name}" in index:
+            translation[:, axis] = motion.values[:, index[f"root.{name}"]]
+    rotations = bone_rotations(skeleton, motion)
+    unit = skeleton.length_unit_m
+    ends = {"root": (translation + skeleton.root_position) * unit}
+    for bone in skeleton.topological_order():
+        info = skeleton.bones[bone]
+        ends[bone] = ends[info.parent] + rotations[bone].apply(
+            info.direction * info.length * unit)
+    return ends
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +236,7 @@ def test_tiny_skeleton_in_radians_with_short_lines(tmp_path):
     skeleton = cmu.read_asf(tmp_path / "tiny.asf")
     assert not skeleton.degrees and skeleton.length_unit_m == pytest.approx(0.0254)
     assert skeleton.root_order == ("tx", "ty", "tz", "rz", "ry", "rx")
-    np.testing.assert_allclose(skeleton.bones["a"].direction, [0, 1, 0])  # normalised
+    np.testing.assert_allclose(skeleton.bones["a"].direction, [0, 1, 0])  # normalized
     rng = np.random.default_rng(1)
     values = np.round(rng.uniform(-1, 1, (5, 9)), 3)
     values[0, 6] = 0.5  # "a 0.5" is shorter than the 8-byte words that check names
@@ -210,7 +252,7 @@ def test_tiny_skeleton_in_radians_with_short_lines(tmp_path):
     layout = [("root", skeleton.root_order), ("a", ("rx",)), ("b", ("ry", "rz"))]
     assert cmu._parse_regular(data, data.index(b"\n1\n") + 1, len(data) - 1, layout)
     # forward kinematics: root R = Rx·Ry·Rz (order RZ RY RX), then a (rx), then b (ry, rz)
-    ends = cmu.bone_end_positions(skeleton, motion)
+    ends = bone_end_positions(skeleton, motion)
     root = Rotation.from_euler("zyx", values[:, [3, 4, 5]])
     a = root * Rotation.from_euler("x", values[:, 6:7])
     b = a * Rotation.from_euler("yz", values[:, 7:9])
@@ -350,8 +392,8 @@ def limb_angles(source: cmu.SourceMotion, clip_asf_angles: bool) -> dict[str, np
         for j, name in enumerate(v2020.JOINT_NAMES):
             values[:, index[f"{name[:-2]}.{name[-2:]}"]] = np.degrees(retargeted.qpos[:, 7 + j])
     sampled = cmu.AmcMotion(motion.path, values, motion.columns, motion.frame_numbers[frames])
-    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in cmu.bone_end_positions(skeleton, sampled).items()}
-    bodies = features.compute_features(retargeted.qpos, dt)["body_positions"]
+    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in bone_end_positions(skeleton, sampled).items()}
+    bodies = motion_arrays.motion_arrays(retargeted.qpos, dt)["body_positions"]
     bodies = bodies.reshape(len(frames), -1, 3)
     position = {name: bodies[:, i] for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}
     angles = {}
@@ -415,9 +457,9 @@ def test_reexpressed_bones_keep_the_asf_pose(tmp_path, skeleton):
     for side in "lr":
         femur = np.stack([hinge(f"{side}femur{a}") for a in ("rx", "ry", "rz")], axis=1)
         assert np.abs(femur - source.data.motion.channel(f"{side}femur")).max() > 1.0
-    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in cmu.bone_end_positions(
+    ends = {k: Y_UP_TO_Z_UP.apply(v) for k, v in bone_end_positions(
         changed, source.data.motion).items()}
-    bodies = features.compute_features(qpos, 0.005)["body_positions"].reshape(4, -1, 3)
+    bodies = motion_arrays.motion_arrays(qpos, 0.005)["body_positions"].reshape(4, -1, 3)
     at = {name: bodies[:, i] for i, name in enumerate(v2020.TRACKED_BODY_NAMES)}
     for side in "lr":
         for (body, child), (start, end) in [(("femur", "tibia"), ("hipjoint", "femur")),
@@ -460,7 +502,7 @@ def test_feet_on_the_ground_real_clip(bundled):
     assert 0.5 < report["contact_fraction"] < 1.0  # forward jumps: airborne phases
     assert report["foot_skate_cm_per_s"] < 10.0
     model, _ = v2020.shared_model()
-    lowest = ground.foot_points(features.body_kinematics(model, qpos))[..., 2].min(axis=1)
+    lowest = ground.foot_points(motion_arrays.body_kinematics(model, qpos))[..., 2].min(axis=1)
     assert abs(np.quantile(lowest, 0.05)) < 0.01  # standing: the lowest point at z = 0
     assert 0.0 < np.quantile(lowest, 0.25) < 0.03
     assert lowest.max() > 0.1  # and well above it in the jumps
@@ -474,7 +516,7 @@ def test_dm_control_tracking_accepts_a_converted_clip(tmp_path, bundled):
     qpos, _ = ground.place_on_ground(retarget_cmu(bundled, dt).qpos, dt)
     path = tmp_path / "clips.h5"
     with h5py.File(path, "w") as handle:
-        write_clip_group(handle, bundled.clip_id, dt, features.compute_features(qpos, dt))
+        write_clip_group(handle, bundled.clip_id, dt, motion_arrays.motion_arrays(qpos, dt))
     env = dm_control_tracking_env(path, [bundled.clip_id], ref_steps=(1, 2))
     for _ in range(3):  # random start frames; reset raises if the initial error exceeds 1e-2
         env.reset()

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
-from conftest import collect_and_import
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
@@ -15,7 +15,12 @@ from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import sha256_file
 from mocapkit.offline.minari_io import collect, import_minari, kitchen_tasks_completed
 from mocapkit.offline.models import (
-    OfflineBC, action_errors, bc_config, build_bc_model, resolve_bc_config,
+    BCTrainConfig,
+    OfflineBC,
+    action_errors,
+    bc_config,
+    build_bc_model,
+    resolve_bc_config,
 )
 from mocapkit.offline.rollout import ReenactmentLatents, numpy_policy, rollout
 from mocapkit.offline.steps import OfflineSteps
@@ -24,6 +29,8 @@ from mocapkit.shards.validate import validate
 from mocapkit.train.config import config_from_dict, config_to_dict
 from mocapkit.train.sampling import dataset_batches
 from mocapkit.train.splits import split_frames
+
+from conftest import collect_and_import
 
 ANTMAZE = "AntMaze_Medium_Diverse_GR-v4"
 KITCHEN = "FrankaKitchen-v1"
@@ -81,8 +88,8 @@ def test_collect_writes_a_real_minari_dataset_deterministically(antmaze, minari_
                                   episodes[0].observations["observation"])
     with pytest.raises(UsageError, match="already exists"):
         collect(ANTMAZE, episodes=1, max_steps=5, dataset_id="test/antmaze-again-v0")
-    for bad in ("no version", "t/one-letter-namespace-v0"):  # Minari's rule, checked first
-        with pytest.raises(UsageError, match="namespace/name-v0"):
+    for bad in ("no version", "badid", "t/one-letter-namespace-v0"):  # Minari's rule too
+        with pytest.raises(UsageError, match="namespace/name-vN"):
             collect(ANTMAZE, episodes=1, max_steps=5, dataset_id=bad)
 
 
@@ -178,10 +185,10 @@ def test_cli_collect_and_import(minari_root, tmp_path):
     result = runner.invoke(app, ["d4rl", "collect", ANTMAZE, "--episodes", "2", "--max-steps",
                                  "7", "--dataset-id", "cli/antmaze-v0", "--seed", "1"])
     assert result.exit_code == 0, result.output
-    again = runner.invoke(app, ["d4rl", "collect", ANTMAZE, "-n", "1", "-T", "3",
+    again = runner.invoke(app, ["d4rl", "collect", ANTMAZE, "--episodes", "1", "-T", "3",
                                 "--dataset-id", "cli/antmaze-v0"])
     assert again.exit_code == 2 and "already exists" in again.output
-    bad = runner.invoke(app, ["d4rl", "collect", "CartPole-v1", "-n", "1", "-T", "3",
+    bad = runner.invoke(app, ["d4rl", "collect", "CartPole-v1", "--episodes", "1", "-T", "3",
                               "--dataset-id", "cli/cartpole-v0"])
     assert bad.exit_code == 2 and "unsupported environment" in bad.output
     # a dataset folder works as SOURCE as well as an id
@@ -216,8 +223,9 @@ def test_offline_steps_respect_episode_boundaries(kitchen):
                                           clip.arrays["actions"][t].astype(np.float32))
             assert (batch["clip"][row], batch["step"][row]) == (index, t)
             row += 1
-    futures = steps.episode_futures(1)
+    futures, mask = steps.episode_futures(1)
     torch.testing.assert_close(futures, batch["future"][12:], rtol=0, atol=0)
+    torch.testing.assert_close(mask, batch["future_mask"][12:], rtol=0, atol=0)
 
 
 def test_split_steps_and_the_shared_batch_source(antmaze):
@@ -252,27 +260,39 @@ def test_encode_shapes_determinism_and_rebuild(kitchen):
     assert (bc_config("antmaze").model.latent_dim, bc_config("antmaze").model.history) == (8, 1)
     model = build_bc_model(config, kitchen)
     batch = OfflineSteps(kitchen, 4, 5).batch(np.arange(6))
-    mean, std = model.encode(batch["future"])
+    mean, std = model.encode(batch["future"], batch["future_mask"])
     assert mean.shape == std.shape == (6, 10) and bool((std > 0).all())
-    torch.testing.assert_close(model.encode(batch["future"])[0], mean, rtol=0, atol=0)
+    torch.testing.assert_close(model.encode(batch["future"], batch["future_mask"])[0], mean,
+                               rtol=0, atol=0)
     latent = torch.tanh(mean)
     assert model.act(batch["history"], latent).shape == (6, 9)
     twin = build_bc_model(config, kitchen)  # same seed, same weights
-    torch.testing.assert_close(twin.encode(batch["future"])[0], mean, rtol=0, atol=0)
+    torch.testing.assert_close(twin.encode(batch["future"], batch["future_mask"])[0], mean,
+                               rtol=0, atol=0)
     # the resolved config survives config.json; with the state dict it rebuilds the model
     resolved = resolve_bc_config(config, kitchen)
     assert (resolved.model.observation_dim, resolved.model.action_dim) == (59, 9)
-    stored = config_from_dict(json.loads(json.dumps(config_to_dict(resolved))))
+    stored = config_from_dict(json.loads(json.dumps(config_to_dict(resolved))), BCTrainConfig)
     assert config_to_dict(stored) == config_to_dict(resolved) and type(stored).kind == "bc"
     rebuilt = OfflineBC(stored.model)
     rebuilt.load_state_dict(model.state_dict())
     torch.testing.assert_close(rebuilt.act(batch["history"], latent),
                                model.act(batch["history"], latent), rtol=0, atol=0)
     other = build_bc_model(bc_config("kitchen", seed=1), kitchen)
-    assert not torch.equal(other.encode(batch["future"])[0], mean)
-    # the inputs are the observation field only (59 per frame), no goals
+    assert not torch.equal(other.encode(batch["future"], batch["future_mask"])[0], mean)
+    # the inputs are the observation field only (59 per frame), no goals; the encoder also
+    # sees which of the 5 future observations are real (padding repeats the last one)
     assert model.policy.hidden[0].in_features == 4 * 59 + 10
-    assert model.encoder.hidden[0].in_features == 5 * 59
+    assert model.encoder.hidden[0].in_features == 5 * 59 + 5
+    padded = batch["future_mask"].clone()
+    padded[:, -2:] = False
+    assert not torch.equal(model.encode(batch["future"], padded)[0],
+                           model.encode(batch["future"], batch["future_mask"])[0])
+    legacy = OfflineBC(dataclasses.replace(resolve_bc_config(config, kitchen).model,
+                                           future_mask=False))
+    assert legacy.encoder.hidden[0].in_features == 5 * 59  # runs made before the mask input
+    assert torch.equal(legacy.encode(batch["future"], padded)[0],
+                       legacy.encode(batch["future"])[0])
     with pytest.raises(UsageError):
         bc_config("hopper")
 
@@ -300,7 +320,7 @@ def test_bc_loss_decreases_and_validation_errors(antmaze):
     assert errors["action_error_zero"] == pytest.approx(
         float(np.linalg.norm(actions["actions"].numpy(), axis=1).mean()), rel=1e-5)
     with torch.no_grad():
-        mean, _ = model.encode(actions["future"])
+        mean, _ = model.encode(actions["future"], actions["future_mask"])
         predicted = model.act(actions["history"], torch.tanh(mean)).numpy()
     assert errors["action_error"] == pytest.approx(
         float(np.linalg.norm(predicted - actions["actions"].numpy(), axis=1).mean()), rel=1e-5)
@@ -308,8 +328,9 @@ def test_bc_loss_decreases_and_validation_errors(antmaze):
 
 def test_the_shared_train_loop_trains_bc(antmaze, tmp_path):
     from mocapkit.train.distributed import DistContext
-    from mocapkit.train.loop import prepare_run, train_loop
+    from mocapkit.train.loop import train_loop
     from mocapkit.train.run_dir import RunDir
+    from mocapkit.train.trainer import prepare_run
 
     config = resolve_bc_config(bc_config("antmaze", steps=12, batch_size=16, log_every=6,
                                          checkpoint_every=6), antmaze)
@@ -320,7 +341,7 @@ def test_the_shared_train_loop_trains_bc(antmaze, tmp_path):
     prepare_run(run, config, resume=False, ctx=ctx)
     model = build_bc_model(config, antmaze)
     result = train_loop(model, dataset_batches(train, config.batch_size, config.seed), config,
-                        run, ctx, validate=lambda m: action_errors(m, val), progress=False)
+                        run, ctx, validate=lambda m: action_errors(m, val))
     assert result.step == 12 and result.final_checkpoint.exists()
     header = run.log_path.read_text().splitlines()[0].split(",")
     assert {"bc", "kl", "val_action_error", "val_action_error_zero"} <= set(header)
@@ -355,7 +376,7 @@ def test_rollout_in_the_real_antmaze(antmaze):
     steps = OfflineSteps(antmaze, 1, 5)
     latents = ReenactmentLatents(model, steps, clips=[2])
     with torch.no_grad():
-        expected = torch.tanh(model.encode(steps.episode_futures(2))[0]).numpy()
+        expected = torch.tanh(model.encode(*steps.episode_futures(2))[0]).numpy()
     np.testing.assert_array_equal(latents(0, 3, None), expected[3])
     np.testing.assert_array_equal(latents(1, 99, None), expected[29])  # held after the end
     policy = numpy_policy(model)

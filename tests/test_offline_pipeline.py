@@ -12,18 +12,19 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import invoke, one_line, read_log
-from conftest import collect_and_import
+from mocapkit import provenance
 from mocapkit.data.latents import check_encodes
 from mocapkit.models.prior import LatentPrior, PriorConfig
 from mocapkit.offline.models import OfflineBC, bc_config
 from mocapkit.offline.rollout import PriorLatents
 from mocapkit.offline.steps import OfflineSteps
-from mocapkit.offline.training import train_bc
+from mocapkit.pipelines.offline import train_bc_stage as train_bc
+from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train import provenance
 from mocapkit.train.run_dir import load_checkpoint
-from mocapkit.train.trainers import load_trained
+
+from cli_helpers import assert_picture, invoke, one_line, read_log
+from conftest import collect_and_import
 
 ANTMAZE = "AntMaze_Medium_Diverse_GR-v4"
 KITCHEN = "FrankaKitchen-v1"
@@ -94,7 +95,8 @@ def test_train_bc_writes_the_run_and_beats_zeros_on_training_data(bc_run, antmaz
     assert [int(r["step"]) for r in rows] == list(range(10, 61, 10))
     assert rows[-1]["val_action_error"] and rows[-1]["val_action_error_zero"]
     assert float(rows[-1]["loss"]) < float(rows[0]["loss"])
-    trained = load_trained(bc_run)
+    assert_picture(bc_run / "curves.png")
+    trained = load_run(bc_run)
     assert isinstance(trained.model, OfflineBC) and not trained.model.training
     assert trained.provenance[provenance.DATA_MANIFEST] == dataset.manifest_sha256
 
@@ -103,7 +105,7 @@ def test_train_bc_resume_reproduces_an_uninterrupted_run(antmaze, tmp_path):
     config = bc_config("antmaze", steps=12, batch_size=16, checkpoint_every=6, log_every=2,
                        device="cpu")
     whole = tmp_path / "whole"
-    train_bc(config, antmaze, whole, progress=False)
+    train_bc(config, antmaze, whole)
     killed = tmp_path / "killed"  # the same run killed after its step-6 checkpoint
     shutil.copytree(whole, killed)
     (killed / "checkpoints" / "final.pt").unlink()
@@ -133,7 +135,7 @@ def test_encode_shapes_values_and_provenance(latents, bc_run, antmaze):
     assert encoded.kind == "latent" and encoded.clip_ids == source.clip_ids
     assert [e.frames for e in encoded.clips] == [e.frames for e in source.clips] == [30] * 3
     assert encoded.manifest.formats == ["h5", "mcap"]
-    trained = load_trained(bc_run)
+    trained = load_run(bc_run)
     record = encoded.manifest.provenance
     assert record["encoder_kind"] == "bc"
     assert record[provenance.ENCODER_CHECKPOINT] == trained.checkpoint_sha256
@@ -143,7 +145,7 @@ def test_encode_shapes_values_and_provenance(latents, bc_run, antmaze):
         clip = encoded.read_clip(clip_id)
         assert clip.arrays["mean"].shape == (30, 8) and clip.arrays["std"].dtype == np.float32
         with torch.no_grad():  # the encoder over the next 5 observations, eval mode
-            mean, std = trained.model.encode(steps.episode_futures(index))
+            mean, std = trained.model.encode(*steps.episode_futures(index))
         np.testing.assert_array_equal(clip.arrays["mean"], mean.numpy())
         np.testing.assert_array_equal(clip.arrays["std"], std.numpy())
         np.testing.assert_array_equal(clip.arrays["latent"], torch.tanh(mean).numpy())
@@ -181,9 +183,9 @@ def test_train_prior_on_offline_latents_uses_the_offline_prior(prior_run, latent
     model = json.loads((prior_run / "config.json").read_text())["model"]
     assert (model["latent_dim"], model["num_layers"], model["d_model"], model["num_components"],
             model["entropy_weight"], model["seq_len"]) == (8, 2, 256, 4, 0.01, 64)
-    prior = load_trained(prior_run)
+    prior = load_run(prior_run)
     assert prior.provenance[provenance.ENCODER_CHECKPOINT] == \
-        load_trained(bc_run).checkpoint_sha256
+        load_run(bc_run).checkpoint_sha256
     assert "val_nll_per_dim" in json.loads((prior_run / "metrics.json").read_text())
 
 
@@ -206,16 +208,44 @@ def test_d4rl_eval_rolls_out_both_latent_sources_in_antmaze(bc_run, prior_run):
     assert json.loads((bc_run / "eval.json").read_text())["sources"] == report["sources"]
 
 
+def test_reenactment_starts_where_the_demonstration_started(antmaze):
+    """The AntMaze re-enactment puts the ant in the dataset episode's stored state with its
+    goal: replaying that episode's actions from there reproduces its observations."""
+    from mocapkit.offline.envs import make_env
+    from mocapkit.offline.evaluate import env_spec_of
+    from mocapkit.offline.rollout import AntMazeStarts
+
+    dataset = Dataset.open(antmaze)
+    steps = OfflineSteps(dataset, history=1, future=5)
+    starts = AntMazeStarts(steps, clips=[1])
+    env_id, kwargs = env_spec_of(dataset)
+    env = make_env(env_id, **kwargs)
+    try:
+        env.reset(seed=123)  # somewhere else, toward another goal
+        observation = starts(env, 0)
+        episode = dataset.read_clip(dataset.clip_ids[1])
+        np.testing.assert_allclose(observation["observation"], episode.arrays["observation"][0],
+                                   atol=1e-12)
+        np.testing.assert_allclose(observation["desired_goal"],
+                                   episode.arrays["desired_goal"][0], atol=1e-12)
+        for t in range(10):
+            observation, *_ = env.step(episode.arrays["actions"][t])
+            np.testing.assert_allclose(observation["observation"],
+                                       episode.arrays["observation"][t + 1], atol=1e-8)
+    finally:
+        env.close()
+
+
 def test_d4rl_eval_in_the_real_kitchen(kitchen, tmp_path, monkeypatch):
     run = tmp_path / "bc"
     invoke("train", "bc", "--data", kitchen, "--out", run, "--steps", 2, "--batch-size", 8,
            "--device", "cpu")
     monkeypatch.chdir(tmp_path)
-    invoke("d4rl", "eval", "--policy", "bc", "-n", 1, "-T", 6)  # a relative RUN
+    invoke("d4rl", "eval", "--policy", "bc", "--episodes", 1, "-T", 6)  # a relative RUN
     report = json.loads((run / "eval.json").read_text())
-    source = report["sources"]["reenactment"]
+    source = report["sources"]["replayed_latents"]  # Kitchen data records no states
     assert report["policy_run"] == str(run.resolve()) and report["prior_run"] is None
-    assert report["env_id"] == KITCHEN and set(report["sources"]) == {"reenactment"}
+    assert report["env_id"] == KITCHEN and set(report["sources"]) == {"replayed_latents"}
     assert source["completed_subtasks_mean"] == 0.0 and "success_rate" not in source
     assert source["per_episode"][0]["steps"] == 6
 
@@ -241,12 +271,13 @@ def test_a_prior_of_another_encoder_is_a_clear_error(bc_run, prior_run, antmaze,
     other = tmp_path / "other-bc"
     invoke("train", "bc", "--data", antmaze, "--out", other, "--steps", 2, "--seed", 1,
            "--device", "cpu")
-    result = invoke("d4rl", "eval", "--policy", other, "--prior", prior_run, "-n", 1, code=1)
+    result = invoke("d4rl", "eval", "--policy", other, "--prior", prior_run, "--episodes", 1,
+                    code=1)
     message = one_line(result)
     assert "different encoder checkpoint" in message and str(prior_run) in message
     assert not (other / "eval.json").exists()
-    swapped = invoke("d4rl", "eval", "--policy", bc_run, "--prior", other, "-n", 1, code=2)
-    assert "not a prior" in one_line(swapped)
+    swapped = invoke("d4rl", "eval", "--policy", bc_run, "--prior", other, "--episodes", 1, code=2)
+    assert "is a bc run; expected a train prior run" in one_line(swapped)
 
 
 def test_prior_latents_sample_over_the_latent_history():
@@ -279,7 +310,7 @@ def test_prior_latents_sample_over_the_latent_history():
 # -- mocapkit run antmaze ---------------------------------------------------------------------
 def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, antmaze, tmp_path):
     out = tmp_path / "pipe"
-    args = ["run", "antmaze", "--source", "pipe/antmaze-random-v0", "--out", out,
+    args = ["run", "antmaze", "pipe/antmaze-random-v0", "--out", out,
             "--bc-steps", 20, "--bc-batch-size", 16, "--prior-steps", 3, "--device", "cpu"]
     first = one_line(invoke(*args))
     for stage in ("import", "train_bc", "encode", "train_prior"):
@@ -288,10 +319,10 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     assert imported.manifest.config["content_sha256"] == source.manifest.config["content_sha256"]
     encoded = Dataset.open(out / "latents")
     check_encodes(encoded, imported)
-    prior = load_trained(out / "prior")
+    prior = load_run(out / "prior")
     assert prior.model.config.num_components == 4
     assert prior.provenance[provenance.ENCODER_CHECKPOINT] == \
-        load_trained(out / "bc").checkpoint_sha256
+        load_run(out / "bc").checkpoint_sha256
     state = json.loads((out / "pipeline.json").read_text())["stages"]
     assert set(state) == {"import", "train_bc", "encode", "train_prior"}
 
@@ -301,13 +332,13 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     # more BC steps: train_bc continues its run (the first 20 steps' log rows are kept), and
     # everything downstream of the new checkpoint runs again
     log_before = read_log(out / "bc")
-    more = one_line(invoke(*args[:6], "--bc-steps", 30, *args[8:]))
+    more = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:]))
     assert "[import] up to date" in more and "[train_bc] running" in more
     assert "[encode] running" in more and "[train_prior] running" in more
     log_after = read_log(out / "bc")
     assert log_after[:len(log_before)] == log_before and log_after[-1]["step"] == "30"
     assert json.loads((out / "bc" / "metrics.json").read_text())["steps"] == 30
-    only = one_line(invoke(*args[:6], "--bc-steps", 30, *args[8:], "--stages", "encode"))
+    only = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:], "--stages", "encode"))
     assert "[encode] up to date" in only and "train_bc" not in only
     bad = invoke(*args, "--stages", "train_vae", code=2)
     assert "unknown stage" in one_line(bad)
@@ -315,7 +346,7 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     folder = minari_root / "pipe" / "antmaze-random-v0"
     folder.rename(tmp_path / "moved")
     try:
-        gone = one_line(invoke(*args[:6], "--bc-steps", 30, *args[8:]))
+        gone = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:]))
         assert gone.count("up to date, skipped") == 4
     finally:
         (tmp_path / "moved").rename(folder)

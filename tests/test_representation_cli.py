@@ -14,18 +14,20 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import invoke, one_line, read_log
 from mocapkit.data.latents import latent_provenance
 from mocapkit.data.windows import MotionWindows
 from mocapkit.kinematics import v2020
-from mocapkit.kinematics.features import MOTION_FEATURES
+from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
 from mocapkit.models.encoding import encoder_receptive_field
+from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
 from mocapkit.shards.writer import DatasetWriter
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.run_dir import load_checkpoint
-from mocapkit.train.trainers import load_trained
+from mocapkit.train.splits import split_frames
+
+from cli_helpers import assert_picture, invoke, one_line, read_log
 
 
 def tiny_vae(steps: int = 6, seed: int = 0) -> list[str]:
@@ -39,7 +41,7 @@ TINY_PRIOR = ["--steps", "8", "--batch-size", "4", "--seq-len", "8", "--layers",
 
 
 def write_motion(root: Path, clips) -> Path:
-    with DatasetWriter(root, "motion", MOTION_FEATURES) as writer:
+    with DatasetWriter(root, "motion", MOTION_ARRAYS) as writer:
         for clip in clips:
             writer.add(clip)
     return root
@@ -93,11 +95,20 @@ def test_train_vae_writes_config_checkpoints_metrics_and_log(vae_run, data):
                 "val_joint_angle_error_deg"):
         assert np.isfinite(metrics[key]) and metrics[key] > 0, key
     assert [int(r["step"]) for r in read_log(vae_run)] == list(range(1, 7))
-    # the VAE normalises with the dataset's manifest statistics
-    mean, std = Dataset.open(data).stats("vae_features").normalisation()
-    model = load_trained(vae_run).model
-    np.testing.assert_allclose(model.feature_mean.numpy(), mean, rtol=1e-6)
-    np.testing.assert_allclose(model.feature_std.numpy(), std, rtol=1e-6)
+    assert_picture(vae_run / "curves.png")  # train and validation curves against steps
+    # the VAE normalizes with the statistics of its training frames only (validation unseen)
+    assert config["normalization"] == "train-split"
+    dataset = Dataset.open(data)
+    split = split_frames([(e.id, e.frames) for e in dataset.clips], config["val_clips"])
+    train_rows = np.concatenate([dataset.read_clip(c, ["vae_features"]).arrays["vae_features"][
+        a:b] for c, ranges in split.train.items() for a, b in ranges])
+    model = load_run(vae_run).model
+    np.testing.assert_allclose(model.feature_mean.numpy(), train_rows.mean(0), rtol=1e-5,
+                               atol=1e-6)
+    np.testing.assert_allclose(model.feature_std.numpy(),
+                               np.maximum(train_rows.std(0), 1e-3), rtol=1e-5, atol=1e-6)
+    everything, _ = dataset.stats("vae_features").normalization()
+    assert not np.allclose(model.feature_mean.numpy(), everything, rtol=1e-4)
 
 
 def test_existing_out_without_resume_is_exit_2(vae_run, data):
@@ -130,7 +141,7 @@ def test_encode_writes_latents_matching_the_source(latents, data, vae_run):
         (e.id, e.frames, e.dt) for e in source.clips]
     assert [(e.license, e.citation, e.source) for e in encoded.clips] == [
         (e.license, e.citation, e.source) for e in source.clips]
-    trained = load_trained(vae_run)
+    trained = load_run(vae_run)
     assert encoded.manifest.provenance == {
         "source_dataset": str(data.resolve()),
         "data_manifest_sha256": source.manifest_sha256,
@@ -163,10 +174,12 @@ def test_encode_is_deterministic(work, latents, vae_run, data):
 
 
 def test_interior_frames_equal_windowed_encoding(latents, vae_run, data):
-    vae = load_trained(vae_run).model
+    vae = load_run(vae_run).model
     reach = encoder_receptive_field(vae.config)
     assert reach == 4  # 1 conv + 1 residual block (2 convs) + 1 conv, kernel 3
-    windows = MotionWindows(data, ["vae_features"], window=16, stride=5, pad=False)
+    windows = MotionWindows(data, ["vae_features"], window=16, stride=5, pad=False,
+                            statistics={"vae_features": (vae.feature_mean.numpy(),
+                                                         vae.feature_std.numpy())})
     batch = windows.batch(np.arange(len(windows)))
     with torch.no_grad():
         mean, std = vae.encode(batch["vae_features"], batch["mask"])
@@ -204,6 +217,7 @@ def test_train_prior_reports_nll_and_baselines_with_provenance(prior_run, latent
                 "baseline_fitted_gaussian_nll_per_dim"):
         assert np.isfinite(metrics[key]), key
     assert metrics["val_frames"] > 0
+    assert_picture(prior_run / "curves.png")
     config = json.loads((prior_run / "config.json").read_text())
     assert config["latents"] == str(latents.resolve())
     assert config["model"]["latent_dim"] == 4 and config["model"]["num_components"] == 2
@@ -217,8 +231,8 @@ def test_train_prior_reports_nll_and_baselines_with_provenance(prior_run, latent
 
 
 def test_prior_defaults_follow_the_encoder_kind(tmp_path):
-    from mocapkit.data.latents import latent_features
     from mocapkit.clip import Clip
+    from mocapkit.data.latents import latent_features
     from mocapkit.pipelines.representation import default_prior_config
 
     with DatasetWriter(tmp_path / "bc_latents", "latent", latent_features(8), formats=("h5",),
@@ -233,8 +247,8 @@ def test_prior_defaults_follow_the_encoder_kind(tmp_path):
 # -- sample -------------------------------------------------------------------------------------
 def test_sample_writes_valid_continuations_with_plausibility(work, prior_run, vae_run, data):
     out = work / "samples"
-    result = invoke("sample", "--prior", prior_run, "--context", "SYN_A:40", "--seconds", "0.3",
-                    "--n", "2", "--out", out)
+    result = invoke("sample", "--prior", prior_run, "--from", "SYN_A:40", "--seconds", "0.3",
+                    "--count", "2", "--out", out)
     assert "SYN_A_from40" in result.output
     samples = Dataset.open(out)
     assert samples.kind == "motion" and samples.manifest.formats == ["h5", "mcap"]
@@ -255,14 +269,26 @@ def test_sample_writes_valid_continuations_with_plausibility(work, prior_run, va
                 "foot_skate_cm_per_s", "ground_offset_cm", "max_penetration_cm"):
         assert np.isfinite(report[key]), key
     assert first.license == Dataset.open(data).manifest.clip("SYN_A").license
-    assert samples.manifest.provenance["prior_checkpoint_sha256"] == load_trained(
+    assert samples.manifest.provenance["prior_checkpoint_sha256"] == load_run(
         prior_run).checkpoint_sha256
     settings = samples.manifest.config["sample"]  # --vae / --data from the prior's latents
     assert (settings["vae"], settings["data"]) == (str(vae_run.resolve()), str(data.resolve()))
+    for clip_id in samples.clip_ids:  # per sample: its root path beside the real clip's, and
+        assert_picture(out / "figures" / f"{clip_id}_paths.png")  # a filmstrip
+        assert_picture(out / "figures" / f"{clip_id}_filmstrip.png", min_width=800)
+
+
+def test_plot_draws_any_motion_clip(data, tmp_path):
+    invoke("plot", data, "--out", tmp_path / "first.png")
+    assert_picture(tmp_path / "first.png", min_width=800, min_height=500)
+    invoke("plot", data, "--clip", "SYN_A", "--out", tmp_path / "a.png")
+    assert_picture(tmp_path / "a.png", min_width=800, min_height=500)
+    assert "no such clip" in one_line(invoke("plot", data, "--clip", "NOPE", "--out",
+                                             tmp_path / "b.png", code=2))
 
 
 def test_sample_is_reproducible_and_can_omit_the_context(work, prior_run):
-    args = ["sample", "--prior", prior_run, "--context", "SYN_B:30", "--seconds", "0.15", "--n",
+    args = ["sample", "--prior", prior_run, "--from", "SYN_B:30", "--seconds", "0.15", "--count",
             "1", "--seed", "3"]
     invoke(*args, "--out", work / "s1")
     invoke(*args, "--out", work / "s2", "--without-context")
@@ -288,7 +314,7 @@ def test_joint_limit_report_counts_out_of_range_hinges():
 
 # -- provenance ---------------------------------------------------------------------------------
 def test_sample_with_latents_of_another_dataset_is_exit_1(work, prior_run, latents, other_data):
-    result = invoke("sample", "--prior", prior_run, "--data", other_data, "--context", "SYN_A:40",
+    result = invoke("sample", "--prior", prior_run, "--data", other_data, "--from", "SYN_A:40",
                     "--seconds", "0.1", "--out", work / "bad1", code=1)
     message = one_line(result)
     assert str(latents.resolve()) in message and str(other_data.resolve()) in message
@@ -298,7 +324,7 @@ def test_sample_with_latents_of_another_dataset_is_exit_1(work, prior_run, laten
 def test_sample_with_a_prior_of_another_vae_is_exit_1(work, prior_run, data):
     other_vae = work / "vae_other"
     invoke("train", "vae", "--data", data, "--out", other_vae, *tiny_vae(steps=2, seed=1))
-    result = invoke("sample", "--prior", prior_run, "--vae", other_vae, "--context", "SYN_A:40",
+    result = invoke("sample", "--prior", prior_run, "--vae", other_vae, "--from", "SYN_A:40",
                     "--seconds", "0.1", "--out", work / "bad2", code=1)
     message = one_line(result)
     assert str(prior_run.resolve()) in message and str(other_vae.resolve()) in message
@@ -307,7 +333,7 @@ def test_sample_with_a_prior_of_another_vae_is_exit_1(work, prior_run, data):
 
 def test_bad_context_is_a_usage_error(work, prior_run):
     for context in ("SYN_A", "NOPE:3", "SYN_A:999"):
-        invoke("sample", "--prior", prior_run, "--context", context, "--seconds", "0.1",
+        invoke("sample", "--prior", prior_run, "--from", context, "--seconds", "0.1",
                "--out", work / "bad3", code=2)
 
 

@@ -4,34 +4,52 @@ exact resume, provenance, and 2-process data-parallel training with gloo."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
+import re
 
 import numpy as np
 import pytest
 import torch
-from conftest import free_port
 import torch.multiprocessing as mp
 from torch import nn
 
+from mocapkit import provenance
 from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
-from mocapkit.train import provenance
+from mocapkit.offline.models import BCTrainConfig
+from mocapkit.rl.vmpo import VMPOConfig
 from mocapkit.train.config import (
-    CONFIG_KINDS, PriorTrainConfig, TrainConfig, VAETrainConfig, config_from_dict,
-    config_to_dict, replace_config,
+    PriorTrainConfig,
+    TrainConfig,
+    VAETrainConfig,
+    config_from_dict,
+    config_to_dict,
+    replace_config,
 )
-from mocapkit.train.distributed import DistContext, resolve_device, setup_distributed
-from mocapkit.train.distributed import teardown_distributed
-from mocapkit.train.loop import learning_rate, prepare_run, train_loop
+from mocapkit.train.distributed import (
+    DistContext,
+    resolve_device,
+    setup_distributed,
+    teardown_distributed,
+)
+from mocapkit.train.loop import learning_rate, train_loop
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.sampling import (
-    StepBatchSampler, batch_indices, callable_batches, dataset_batches, ordered_batch_indices,
+    StepBatchSampler,
+    batch_indices,
+    callable_batches,
+    dataset_batches,
+    ordered_batch_indices,
     step_seed,
 )
 from mocapkit.train.splits import parse_val_clips, split_frames
-from mocapkit.train.trainers import load_trained, train_prior, train_vae
+from mocapkit.train.trainer import prepare_run, train
+from mocapkit.train.trainers import PriorData, VAEData, fit_prior, fit_vae, load_vae
+
+from conftest import free_port
 
 
 # -- configs ------------------------------------------------------------------------------------
@@ -50,14 +68,16 @@ def test_config_round_trip_and_errors():
     assert config.steps == 7 and config.lr == 3e-4 and config.model.latent_dim == 8
     data = json.loads(json.dumps(config_to_dict(config)))
     assert data["kind"] == "vae"
-    assert config_from_dict(data) == config
+    assert config_from_dict(data, VAETrainConfig) == config
     with pytest.raises(UsageError, match="unknown settings"):
-        config_from_dict({**data, "bogus": 1})
-    with pytest.raises(UsageError, match="expected 'prior'"):
+        config_from_dict({**data, "bogus": 1}, VAETrainConfig)
+    with pytest.raises(UsageError, match="a vae run, not a prior run"):
         config_from_dict(data, PriorTrainConfig)
+    old = {**data, "torch_threads": 1}  # a setting renamed since: old config.json files load
+    del old["threads"]
+    assert config_from_dict(old, VAETrainConfig).threads == 1
     with pytest.raises(UsageError, match="no setting"):
         replace_config(config, nonsense=3)
-    assert set(CONFIG_KINDS) >= {"vae", "prior"}
 
 
 def test_learning_rate_warmup():
@@ -155,7 +175,7 @@ def test_datasets_with_their_own_order_are_sampled_in_it():
 
 # -- run directories, checkpoints, resume ---------------------------------------------------
 class RandomWindows(torch.utils.data.Dataset):
-    """Random normalised VAE windows; can fail on a chosen item to simulate a crash."""
+    """Random normalized VAE windows; can fail on a chosen item to simulate a crash."""
 
     def __init__(self, count=12, window=16, seed=0, fail_at=None):
         g = torch.Generator().manual_seed(seed)
@@ -193,12 +213,13 @@ def vae_stats():
 def test_train_vae_writes_the_run_directory(tmp_path):
     mean, std = vae_stats()
     data = RandomWindows()
-    metrics = train_vae(small_vae_config(), data, tmp_path / "run", feature_mean=mean,
-                        feature_std=std, train_clips=[data.features[1]],
-                        val_clips=[data.features[2]],
-                        provenance={"data_manifest_sha256": "ab" * 32}, progress=False)
+    metrics = train(fit_vae, small_vae_config(), VAEData(
+        data, mean, std, train_clips=[data.features[1]], val_clips=[data.features[2]],
+        provenance={"data_manifest_sha256": "ab" * 32}), tmp_path / "run")
     run = RunDir(tmp_path / "run")
-    assert run.read_config() == small_vae_config()
+    # the resolved config, with what the thread rule chose (MOCAPKIT_THREADS=1 under the tests)
+    assert run.read_config(VAETrainConfig) == dataclasses.replace(small_vae_config(),
+                                                                  threads_chosen=1)
     assert {"train_mpjpe_cm", "val_mpjpe_cm", "val_root_orientation_error_deg",
             "val_joint_angle_error_deg"} <= set(metrics)
     assert json.loads(run.metrics_path.read_text()) == pytest.approx(metrics)
@@ -210,7 +231,7 @@ def test_train_vae_writes_the_run_directory(tmp_path):
     rows = read_log(tmp_path / "run")
     assert [int(r["step"]) for r in rows] == list(range(1, 7))
     assert {"loss", "recon", "kl", "lr", "samples_per_s", "val_mpjpe_cm"} <= set(rows[0])
-    trained = load_trained(tmp_path / "run")
+    trained = load_vae(tmp_path / "run")
     assert not trained.model.training and trained.provenance == state["provenance"]
     torch.testing.assert_close(trained.model.state_dict(), state["model"])
 
@@ -232,15 +253,12 @@ def test_existing_run_without_resume_is_a_usage_error(tmp_path):
 def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path):
     mean, std = vae_stats()
     config = small_vae_config()
-    train_vae(config, RandomWindows(), tmp_path / "whole", feature_mean=mean, feature_std=std,
-              progress=False)
+    train(fit_vae, config, VAEData(RandomWindows(), mean, std), tmp_path / "whole")
     # crash while fetching the batch of step 5: steps 1-4 done, checkpoint at 3
     with pytest.raises(KeyboardInterrupt):
-        train_vae(config, RandomWindows(fail_at=8), tmp_path / "split", feature_mean=mean,
-                  feature_std=std, progress=False)
+        train(fit_vae, config, VAEData(RandomWindows(fail_at=8), mean, std), tmp_path / "split")
     assert len(read_log(tmp_path / "split")) == 4
-    train_vae(config, RandomWindows(), tmp_path / "split", feature_mean=mean, feature_std=std,
-              resume=True, progress=False)
+    train(fit_vae, config, VAEData(RandomWindows(), mean, std), tmp_path / "split", resume=True)
     whole, split = read_log(tmp_path / "whole"), read_log(tmp_path / "split")
     assert [r["step"] for r in split] == [r["step"] for r in whole]
     for a, b in zip(whole, split):
@@ -254,12 +272,12 @@ def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path):
 def test_resume_checks_provenance(tmp_path):
     mean, std = vae_stats()
     config = small_vae_config(steps=2)
-    train_vae(config, RandomWindows(), tmp_path / "run", feature_mean=mean, feature_std=std,
-              provenance={"data_manifest_sha256": "1" * 64}, progress=False)
+    train(fit_vae, config, VAEData(RandomWindows(), mean, std,
+                                   provenance={"data_manifest_sha256": "1" * 64}), tmp_path / "run")
     with pytest.raises(ProvenanceError, match="data manifest"):
-        train_vae(small_vae_config(steps=4), RandomWindows(), tmp_path / "run", feature_mean=mean,
-                  feature_std=std, provenance={"data_manifest_sha256": "2" * 64}, resume=True,
-                  progress=False)
+        train(fit_vae, small_vae_config(steps=4), VAEData(
+            RandomWindows(), mean, std, provenance={"data_manifest_sha256": "2" * 64}),
+            tmp_path / "run", resume=True)
 
 
 def test_provenance_record_and_check(tmp_path):
@@ -274,24 +292,32 @@ def test_provenance_record_and_check(tmp_path):
                          "dataset D")
 
 
-def test_train_prior_reports_nll_and_baselines(tmp_path):
-    t = torch.arange(200) * 0.1
+def test_train_prior_reports_nll_and_baselines_on_held_out_windows(tmp_path):
+    """Trained on the first 160 frames of four sines, validated on frames 160-239, which it
+    never saw: the prior predicts the continuation better than a fitted Gaussian, and that
+    better than a standard normal."""
+    t = torch.arange(240) * 0.1
     means = torch.stack([torch.sin(t * (i + 1) * 0.3) for i in range(4)], 1)
 
     class Windows(torch.utils.data.Dataset):
+        def __init__(self, first: int, last: int, stride: int = 1):
+            self.starts = list(range(first, last - 9 + 1, stride))
+
         def __len__(self):
-            return 200 - 9
+            return len(self.starts)
 
         def __getitem__(self, i):
-            return {"mean": means[i:i + 9], "std": torch.full((9, 4), 0.05),
+            start = self.starts[i]
+            return {"mean": means[start:start + 9], "std": torch.full((9, 4), 0.05),
                     "mask": torch.ones(9, dtype=torch.bool)}
 
-    config = PriorTrainConfig(steps=60, batch_size=8, log_every=20, device="cpu",
+    config = PriorTrainConfig(steps=150, batch_size=8, log_every=50, device="cpu",
                               model=PriorConfig(latent_dim=4, d_model=32, num_layers=1,
                                                 num_components=2, seq_len=8))
-    metrics = train_prior(config, Windows(), tmp_path / "prior", train_latent_means=means,
-                          val_windows=Windows(), progress=False)
-    assert metrics["val_frames"] == (200 - 9) * 8
+    held_out = Windows(160, 240, stride=8)
+    metrics = train(fit_prior, config, PriorData(Windows(0, 160), means[:160], held_out),
+                    tmp_path / "prior")
+    assert metrics["val_frames"] == len(held_out) * 8 == 72
     assert metrics["val_nll_per_dim"] < metrics["baseline_fitted_gaussian_nll_per_dim"]
     assert metrics["baseline_fitted_gaussian_nll_per_dim"] < metrics[
         "baseline_standard_normal_nll_per_dim"]
@@ -332,7 +358,7 @@ def _train_toy(ctx: DistContext, out, batch_size: int) -> nn.Module:
         torch.manual_seed(123)
         model = ToyRegression()
     batches = dataset_batches(ToyData(), batch_size, config.seed, ctx.rank, ctx.world_size)
-    train_loop(model, batches, config, run, ctx, progress=False)
+    train_loop(model, batches, config, run, ctx)
     return model
 
 
@@ -351,8 +377,7 @@ def test_train_loop_takes_a_batch_sampling_callable(tmp_path):
         return {"x": data.x[rows], "y": data.y[rows]}
 
     torch.manual_seed(0)
-    result = train_loop(ToyRegression(), callable_batches(sample), config, run, DistContext(),
-                        progress=False)
+    result = train_loop(ToyRegression(), callable_batches(sample), config, run, DistContext())
     assert seen == list(range(6)) and result.step == 6
     assert [int(r["step"]) for r in read_log(tmp_path / "run")] == [3, 6]
 
@@ -383,3 +408,29 @@ def test_two_process_gloo_run_synchronises_gradients(tmp_path):
     state = load_checkpoint(tmp_path / "ddp" / "checkpoints" / "final.pt")
     assert state["step"] == 8
     assert len(read_log(tmp_path / "ddp")) == 2
+
+
+@pytest.mark.parametrize("build, message", [
+    (lambda: VAETrainConfig(steps=0), "VAETrainConfig.steps = 0: must be >= 1"),
+    (lambda: VAETrainConfig(device="gpu"), "VAETrainConfig.device = 'gpu': must be one of"),
+    (lambda: replace_config(VAETrainConfig(), **{"model.kernel_size": 4}),
+     "VAEConfig.kernel_size = 4: must be an odd number >= 1"),
+    (lambda: PriorConfig(d_model=10, num_heads=3), "d_model = 10: must be a multiple"),
+    (lambda: PriorTrainConfig(lr=float("nan")), "PriorTrainConfig.lr = nan: must be > 0.0"),
+    (lambda: VMPOConfig(gamma=1.5),
+     "VMPOConfig.gamma = 1.5: must be in (0.0, 1.0]"),
+    (lambda: BCTrainConfig(env="hopper"),
+     "BCTrainConfig.env = 'hopper': must be one of 'antmaze', 'kitchen'"),
+])
+def test_configs_validate_themselves(build, message):
+    with pytest.raises(UsageError, match=re.escape(message)):
+        build()
+
+
+def test_a_bad_setting_is_a_usage_error_before_any_work(tmp_path):
+    from cli_helpers import invoke, one_line
+
+    result = invoke("train", "vae", "--data", tmp_path / "missing", "--out", tmp_path / "run",
+                    "--device", "gpu", code=2)
+    assert "VAETrainConfig.device = 'gpu'" in one_line(result)
+    assert not (tmp_path / "run").exists()

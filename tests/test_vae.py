@@ -8,14 +8,26 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mocapkit.kinematics import v2020
-from mocapkit.models.losses import gaussian_kl
-from mocapkit.kinematics.motion_features import (
-    FEATURE_NAMES, FEATURE_SLICES, NUM_FEATURES, feature_statistics, features_to_qpos,
-    integrate_root, motion_features, start_pose,
+from mocapkit.kinematics.vae_features import (
+    FEATURE_NAMES,
+    FEATURE_SLICES,
+    NUM_VAE_FEATURES,
+    feature_statistics,
+    integrate_root,
+    start_pose,
+    vae_features,
+    vae_features_to_qpos,
 )
+from mocapkit.models.losses import gaussian_kl
 from mocapkit.models.vae import (
-    RECON_OPTIMUM, MotionVAE, VAEConfig, bounded_quat_dist_squared, joint_angle_error_deg,
-    mpjpe_root_frame_cm, reconstruction_metrics, root_orientation_error_deg,
+    RECON_OPTIMUM,
+    MotionVAE,
+    VAEConfig,
+    bounded_quat_dist_squared,
+    joint_angle_error_deg,
+    mpjpe_root_frame_cm,
+    reconstruction_metrics,
+    root_orientation_error_deg,
 )
 
 DT = 0.03
@@ -63,24 +75,24 @@ def assert_same_qpos(a: np.ndarray, b: np.ndarray, tol: float) -> None:
 
 # -- features ---------------------------------------------------------------------------------
 def test_feature_layout_is_documented_and_complete():
-    assert NUM_FEATURES == 66 == len(FEATURE_NAMES)
+    assert NUM_VAE_FEATURES == 66 == len(FEATURE_NAMES)
     covered = sorted(i for s in FEATURE_SLICES.values() for i in range(s.start, s.stop))
-    assert covered == list(range(NUM_FEATURES))
+    assert covered == list(range(NUM_VAE_FEATURES))
     assert FEATURE_NAMES[FEATURE_SLICES["joints"]] == v2020.JOINT_NAMES
 
 
 def test_features_invert_to_the_clip():
     qpos = smooth_clip(200)
-    features = motion_features(qpos, DT)
-    assert features.shape == (200, NUM_FEATURES)
+    features = vae_features(qpos, DT)
+    assert features.shape == (200, NUM_VAE_FEATURES)
     xy, yaw = start_pose(qpos)
-    assert_same_qpos(features_to_qpos(features, DT, xy, yaw), qpos, 1e-9)
+    assert_same_qpos(vae_features_to_qpos(features, DT, xy, yaw), qpos, 1e-9)
 
 
 def test_features_known_values_for_straight_walk():
     qpos = np.tile(v2020.rest_qpos(), (10, 1))
     qpos[:, 0] = 1.2 * DT * np.arange(10)  # 1.2 m/s along +x, facing +x
-    features = motion_features(qpos, DT)
+    features = vae_features(qpos, DT)
     np.testing.assert_allclose(features[:, 0], 1.2, atol=1e-12)  # forward
     np.testing.assert_allclose(features[:, 1:3], 0.0, atol=1e-12)  # no sideways, no turning
     np.testing.assert_allclose(features[:, 3], v2020.UPRIGHT_ROOT_HEIGHT)
@@ -92,20 +104,20 @@ def test_features_known_values_for_straight_walk():
 def test_features_are_heading_invariant(angle):
     qpos = smooth_clip(120, seed=1)
     turned = rotate_clip(qpos, angle, shift=(3.0, -1.0))
-    np.testing.assert_allclose(motion_features(turned, DT), motion_features(qpos, DT), atol=1e-9)
+    np.testing.assert_allclose(vae_features(turned, DT), vae_features(qpos, DT), atol=1e-9)
     # only the integration start differs: the features of the north clip rebuild the east one
     xy, yaw = start_pose(turned)
     turn = yaw - start_pose(qpos)[1]
     assert np.isclose(np.angle(np.exp(1j * turn)), np.angle(np.exp(1j * angle)))
-    assert_same_qpos(features_to_qpos(motion_features(qpos, DT), DT, xy, yaw), turned, 1e-9)
+    assert_same_qpos(vae_features_to_qpos(vae_features(qpos, DT), DT, xy, yaw), turned, 1e-9)
 
 
 def test_integration_ignores_padded_frames():
-    features = torch.from_numpy(motion_features(smooth_clip(50), DT))
+    features = torch.from_numpy(vae_features(smooth_clip(50), DT))
     mask = torch.ones(50, dtype=torch.bool)
     mask[40:] = False
     garbage = features.clone()
-    garbage[40:] = torch.randn(10, NUM_FEATURES) * 100
+    garbage[40:] = torch.randn(10, NUM_VAE_FEATURES) * 100
     for a, b in zip(integrate_root(features, DT, mask=mask),
                     integrate_root(garbage, DT, mask=mask)):
         torch.testing.assert_close(a[:40], b[:40])
@@ -113,25 +125,25 @@ def test_integration_ignores_padded_frames():
 
 def test_features_and_inverse_accept_negative_stride_views():
     qpos = smooth_clip(30)[::-1]  # e.g. a clip played backwards: a view, not a copy
-    np.testing.assert_array_equal(motion_features(qpos, DT), motion_features(qpos.copy(), DT))
-    features = motion_features(qpos.copy(), DT)[::-1]
-    np.testing.assert_array_equal(features_to_qpos(features, DT),
-                                  features_to_qpos(features.copy(), DT))
+    np.testing.assert_array_equal(vae_features(qpos, DT), vae_features(qpos.copy(), DT))
+    features = vae_features(qpos.copy(), DT)[::-1]
+    np.testing.assert_array_equal(vae_features_to_qpos(features, DT),
+                                  vae_features_to_qpos(features.copy(), DT))
 
 
 def test_feature_statistics_floor_constant_dims():
-    features = motion_features(np.tile(v2020.rest_qpos(), (5, 1)), DT)
+    features = vae_features(np.tile(v2020.rest_qpos(), (5, 1)), DT)
     mean, std = feature_statistics(features)
-    assert mean.shape == std.shape == (NUM_FEATURES,)
+    assert mean.shape == std.shape == (NUM_VAE_FEATURES,)
     assert (std >= 1e-3).all()
 
 
 # -- the VAE ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def clip_features() -> torch.Tensor:
-    """(2, 64, 66) float32 normalised features of two clips, and their statistics."""
-    raw = np.stack([motion_features(smooth_clip(64, seed=s), DT) for s in (0, 1)])
-    mean, std = feature_statistics(raw.reshape(-1, NUM_FEATURES))
+    """(2, 64, 66) float32 normalized features of two clips, and their statistics."""
+    raw = np.stack([vae_features(smooth_clip(64, seed=s), DT) for s in (0, 1)])
+    mean, std = feature_statistics(raw.reshape(-1, NUM_VAE_FEATURES))
     return torch.as_tensor((raw - mean) / std, dtype=torch.float32), mean, std
 
 
@@ -143,11 +155,11 @@ def vae(clip_features) -> MotionVAE:
 
 
 def test_pose_reproduces_mujoco_body_positions(vae, clip_features, v2020_model):
-    from mocapkit.kinematics.features import body_kinematics
+    from mocapkit.kinematics.motion_arrays import body_kinematics
 
     model, index = v2020_model
     features = clip_features[0][:1]
-    qpos = features_to_qpos(vae.denormalize(features)[0].double().numpy(), DT)
+    qpos = vae_features_to_qpos(vae.denormalize(features)[0].double().numpy(), DT)
     pose = vae.pose(features)
     expected = body_kinematics(model, qpos).xpos[:, index.tracked_bodies]
     assert np.abs(pose["body_pos"][0].double().numpy() - expected).max() < 2e-4  # float32
@@ -247,12 +259,14 @@ def test_a_clip_facing_north_reconstructs_facing_east(vae):
     clip is its reconstruction of the north-facing one, turned (integrated from its start)."""
     north = smooth_clip(64, seed=3)
     east = rotate_clip(north, -np.pi / 2, shift=(5.0, 2.0))
-    norm = lambda q: vae.normalize(torch.as_tensor(motion_features(q, DT), dtype=torch.float32))
+    def norm(q):
+        return vae.normalize(torch.as_tensor(vae_features(q, DT), dtype=torch.float32))
+
     recon_north = vae.denormalize(vae.reconstruct(norm(north)[None]))[0].double().numpy()
     recon_east = vae.denormalize(vae.reconstruct(norm(east)[None]))[0].double().numpy()
     np.testing.assert_allclose(recon_east, recon_north, atol=1e-5)
-    rebuilt = features_to_qpos(recon_north, DT, *start_pose(east))
-    turned = rotate_clip(features_to_qpos(recon_north, DT, *start_pose(north)), -np.pi / 2,
+    rebuilt = vae_features_to_qpos(recon_north, DT, *start_pose(east))
+    turned = rotate_clip(vae_features_to_qpos(recon_north, DT, *start_pose(north)), -np.pi / 2,
                          shift=(5.0, 2.0))
     assert_same_qpos(rebuilt, turned, 1e-6)
 
@@ -311,3 +325,55 @@ def test_reconstruction_metrics_on_whole_clips(vae, clip_features):
     metrics = reconstruction_metrics(vae, [clip_features[0][0], clip_features[0][1, :30]])
     assert set(metrics) == {"mpjpe_cm", "root_orientation_error_deg", "joint_angle_error_deg"}
     assert all(np.isfinite(v) and v > 0 for v in metrics.values())  # untrained: not perfect
+
+
+def test_reconstruction_terms_are_the_papers_loss_on_dm_control_features():
+    """Every term of the C.1 loss computed by hand from dm_control's own `get_features` and
+    `bounded_quat_dist` on a real pose pair (two frames 0.12 s apart of the bundled CMU clip)
+    equals `MotionVAE.reconstruction_terms`: pins -10, -40, -2, the weights 0.1 / 0.15 / 0.65,
+    the 0.6 and the -1/2."""
+    from dm_control import mjcf
+    from dm_control.locomotion.tasks.reference_pose import utils
+    from dm_control.locomotion.tasks.reference_pose.rewards import bounded_quat_dist
+
+    from mocapkit.retarget.cmu import retarget_cmu
+    from mocapkit.sources.cmu import bundled_clip, load_cmu
+
+    amc, _ = bundled_clip()
+    qpos = retarget_cmu(load_cmu(amc), 0.03).qpos
+    arena, walker = v2020.build_dm_control_scene()
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    features = []
+    for frame in (100, 104):
+        utils.set_walker(physics, walker, qpos[frame], np.zeros(62))
+        physics.forward()
+        features.append({k: np.ravel(v).astype(np.float64)
+                         for k, v in utils.get_features(physics, walker).items()})
+    reference, other = features
+
+    def delta(name):
+        return other[name] - reference[name]
+
+    d_jpos = np.abs(delta("body_positions")).mean()
+    d_jrot = np.abs(delta("joints")).mean()
+    r_root = np.exp(-10.0 * np.sum(delta("position") ** 2))
+    r_app = np.exp(-40.0 * np.sum(delta("appendages") ** 2))
+    quat_distance = bounded_quat_dist(other["body_quaternions"].reshape(31, 4),
+                                      reference["body_quaternions"].reshape(31, 4))
+    r_bq = np.exp(-2.0 * np.sum(quat_distance ** 2))
+    recon = -0.5 * (1.0 - (d_jpos + d_jrot) / 0.6 + 0.1 * r_root + 0.15 * r_app + 0.65 * r_bq)
+    assert 0.01 < r_app < 0.99 and 0.01 < r_bq < 0.99  # a pair where every term matters
+
+    def pose(f):
+        return {"root_pos": torch.tensor(f["position"]).view(1, 1, 3),
+                "joints": torch.tensor(f["joints"]).view(1, 1, 56),
+                "body_pos": torch.tensor(f["body_positions"]).view(1, 1, 31, 3),
+                "body_quat": torch.tensor(f["body_quaternions"]).view(1, 1, 31, 4),
+                "appendages": torch.tensor(f["appendages"]).view(1, 1, 5, 3)}
+
+    terms = MotionVAE(VAEConfig()).reconstruction_terms(pose(reference), pose(other))
+    expected = {"d_jpos": d_jpos, "d_jrot": d_jrot, "r_root": r_root, "r_app": r_app,
+                "r_bq": r_bq, "recon": recon}
+    for name, value in expected.items():
+        np.testing.assert_allclose(terms[name].item(), value, rtol=1e-12, atol=1e-14,
+                                   err_msg=name)

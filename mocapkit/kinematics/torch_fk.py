@@ -7,15 +7,14 @@ offsets (``body_pos``), rest orientations (``body_quat``) and up to three hinges
 (``jnt_axis``, angles relative to ``qpos0``, rotating about the anchor ``jnt_pos``). Every
 leading dimension is a batch dimension, so (B, T) windows go through in one call.
 
-Cost (2 CPU threads, float32, 128 x 256 frames, quiet machine): ~50 ms forward, ~130 ms
-forward + backward (1 thread: ~75 / ~225 ms). To get there the layer works on "structure of
-arrays" tensors, (component, body, frame), so every op is one contiguous elementwise kernel; the
-local rotations of all bodies are computed at once in closed form (V2020's hinges are, per body,
-a subsequence of the ASF order rz, ry, rx); only the composition with the parent loops, once per
-*tree level* (10 levels); and the backward is analytic (`_ForwardKinematics`): each hinge's
-gradient is its world axis dotted with the moment of the position/orientation gradients of its
-subtree about its anchor, accumulated level by level (autograd through the same forward: ~1.5x
-slower and far more ops).
+For speed (`benchmarks/train.py` times it: ``fk_forward_backward_ms``) the layer works on
+"structure of arrays" tensors, (component, body, frame), so every op is one contiguous
+elementwise kernel; the local rotations of all bodies are computed at once in closed form
+(V2020's hinges are, per body, a subsequence of the ASF order rz, ry, rx); only the composition
+with the parent loops, once per *tree level* (10 levels); and the backward is analytic
+(`_ForwardKinematics`): each hinge's gradient is its world axis dotted with the moment of the
+position/orientation gradients of its subtree about its anchor, accumulated level by level
+(far fewer ops than autograd through the same forward).
 """
 
 from __future__ import annotations
@@ -24,7 +23,6 @@ import mujoco
 import numpy as np
 import torch
 from torch import Tensor, addcmul, nn
-
 
 # ---------------------------------------------------------------------------------------------
 # Rotation helpers on (..., 4) wxyz quaternions / (..., 3, 3) matrices (any leading dims)
@@ -386,7 +384,7 @@ class V2020ForwardKinematics(nn.Module):
 
         Args:
           root_pos: (..., 3) m, world position of the free root (qpos[0:3]).
-          root_quat: (..., 4) wxyz world orientation of the root (qpos[3:7]); normalised here.
+          root_quat: (..., 4) wxyz world orientation of the root (qpos[3:7]); normalized here.
           joints: (..., 56) radians, hinge angles in `v2020.JOINT_NAMES` order (qpos[7:]).
           bodies: (K,) distinct body ids to return (default: all, in MuJoCo order).
         Returns:
@@ -433,7 +431,7 @@ class _ForwardKinematics(torch.autograd.Function):
         force, torque, grad_angles = layer._backward(positions, quats, half_cos, half_sin,
                                                      to_rows(grad_pos), to_rows(grad_quat))
         # Unit quaternion q = (w, u) turned by a world-frame d(omega): dq = 1/2 (0, d omega) q,
-        # so dL/dq = 2 (-T.u, w T + T x u); the normalisation divides by |q| (tangent already).
+        # so dL/dq = 2 (-T.u, w T + T x u); the normalization divides by |q| (tangent already).
         torque = torque.t()
         w, u = unit[:, :1], unit[:, 1:]
         grad_unit = 2.0 * torch.cat(((-torque * u).sum(-1, keepdim=True),

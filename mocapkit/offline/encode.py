@@ -38,7 +38,7 @@ def encode_offline(trained, dataset: str | Path | Dataset, out: str | Path, *,
     Encodes on the model's device. The manifest's provenance is `latent_provenance` (source
     manifest sha256, encoder run, kind ``bc``, checkpoint sha256). An existing ``out`` is
     replaced once the new dataset is complete (refusing it is the caller's choice: `mocapkit
-    encode` does unless --overwrite). UsageError when the model is not an encoder + BC;
+    encode` does). UsageError when the model is not an encoder + BC;
     InputError when the dataset's observations do not fit the encoder.
     """
     model = trained.model
@@ -62,7 +62,7 @@ def encode_offline(trained, dataset: str | Path | Dataset, out: str | Path, *,
                        provenance=latent_provenance(source, trained.run, "bc",
                                                     trained.checkpoint_sha256)) as writer:
         for index, entry in enumerate(source.clips):
-            arrays = _encode_episode(model, steps.episode_futures(index), device)
+            arrays = _encode_episode(model, *steps.episode_futures(index), device)
             writer.add(Clip(entry.id, entry.dt, arrays,
                             source={"format": "latent", "source_clip": entry.id,
                                     "source_sha256": entry.source_sha256},
@@ -73,11 +73,12 @@ def encode_offline(trained, dataset: str | Path | Dataset, out: str | Path, *,
 
 
 @torch.no_grad()
-def _encode_episode(model: OfflineBC, futures: torch.Tensor, device: torch.device
-                    ) -> dict[str, np.ndarray]:
-    """(T, F, D) future observations -> ``mean``, ``std`` (pre-tanh) and ``latent`` =
-    tanh(mean), each (T, Z) float32."""
-    parts = [model.encode(futures[first:first + ENCODE_BATCH].to(device))
+def _encode_episode(model: OfflineBC, futures: torch.Tensor, mask: torch.Tensor,
+                    device: torch.device) -> dict[str, np.ndarray]:
+    """(T, F, D) future observations and their (T, F) mask -> ``mean``, ``std`` (pre-tanh) and
+    ``latent`` = tanh(mean), each (T, Z) float32."""
+    parts = [model.encode(futures[first:first + ENCODE_BATCH].to(device),
+                          mask[first:first + ENCODE_BATCH].to(device))
              for first in range(0, len(futures), ENCODE_BATCH)]
     dim = model.config.latent_dim
     mean = torch.cat([m for m, _ in parts]) if parts else torch.zeros(0, dim)

@@ -17,6 +17,7 @@ its desired goal (the environment's own completion test).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import re
@@ -32,8 +33,10 @@ from mocapkit.clip import Clip, FeatureSpec
 from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import sha256_bytes, sha256_file
 from mocapkit.offline.envs import env_dt, env_family, make_env, make_env_from_spec
+from mocapkit.outputs import discard_staging, make_staging_dir, output_lock, writes
 from mocapkit.shards.manifest import Manifest
 from mocapkit.shards.writer import DEFAULT_SHARD_BYTES, DatasetWriter
+from mocapkit.train.trainer import TrainedRun
 
 D4RL_LICENSE = "CC BY 4.0 (D4RL datasets)"
 D4RL_CITATION = ("J. Fu, A. Kumar, O. Nachum, G. Tucker, S. Levine. D4RL: Datasets for Deep "
@@ -57,19 +60,22 @@ def check_dataset_id(dataset_id: str) -> None:
     characters); UsageError otherwise."""
     from minari.dataset.minari_dataset import parse_dataset_id
 
-    try:
-        parse_dataset_id(dataset_id)
-        valid = bool(_DATASET_ID.match(dataset_id))
-    except ValueError:
-        valid = False
+    valid = bool(_DATASET_ID.match(dataset_id))
+    if valid:
+        try:
+            parse_dataset_id(dataset_id)
+        except (ValueError, TypeError):
+            valid = False
     if not valid:
-        raise UsageError(f"dataset id {dataset_id!r} must look like namespace/name-v0 (a "
-                         "namespace of at least two characters, a version)")
+        raise UsageError(f"--dataset-id {dataset_id!r} must have the format namespace/name-vN "
+                         "(e.g. local/antmaze-medium-v0; a namespace of at least two "
+                         "characters, a version number)")
 
 
 # -- collect ----------------------------------------------------------------------------------
-def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy: str = "random",
-            seed: int = 0, progress: Progress | None = None, prior: str | None = None,
+def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str,
+            policy: str | TrainedRun = "random", seed: int = 0,
+            progress: Progress | None = None, prior: TrainedRun | None = None,
             temperature: float = 1.0) -> Path:
     """Run ``episodes`` episodes of at most ``max_steps`` steps (an episode also ends when the
     environment terminates or its time limit truncates it; a cut at ``max_steps`` is recorded as
@@ -79,27 +85,37 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
     seeded with ``seed``, so a seed gives the same dataset. Infos recorded per observation:
     AntMaze ``success``, ``qpos`` (15), ``qvel`` (14), ``goal`` (2) (as D4RL's AntMaze
     datasets); Kitchen ``episode_task_completions`` (bool per task, tasks sorted by name).
-    ``policy`` is ``random`` or a ``train bc`` run directory (`rollout.TrainedActor`: a random
-    latent per episode, or latents sampled from the ``prior`` run). Returns the dataset folder.
+    ``policy`` is ``random`` or a loaded ``train bc`` run (`rollout.TrainedActor`: a random
+    latent per episode, or latents sampled from the loaded ``prior`` run). Returns the dataset
+    folder.
     """
-    import minari
-
     check_dataset_id(dataset_id)
     if episodes < 1 or max_steps < 1:
         raise UsageError("--episodes and --max-steps must be at least 1")
-    if policy not in POLICIES and not (Path(policy) / "config.json").is_file():
-        raise UsageError(f"--policy must be random or a train bc run directory, not {policy!r}")
-    if prior is not None and policy in POLICIES:
+    if isinstance(policy, str) and policy not in POLICIES:
+        raise UsageError(f"--policy must be random or a train bc run, not {policy!r}")
+    if prior is not None and isinstance(policy, str):
         raise UsageError("--prior needs --policy RUN (a train bc run)")
     folder = minari_root() / dataset_id
-    if folder.exists():
-        raise UsageError(f"Minari dataset {dataset_id} already exists at {folder}; choose "
-                         f"another id or delete it (minari delete {dataset_id})")
+    with output_lock(folder):
+        if folder.exists():
+            raise UsageError(f"Minari dataset {dataset_id} already exists at {folder}; choose "
+                             f"another id or delete it (minari delete {dataset_id})")
+        _collect(env_id, episodes, max_steps, dataset_id, policy, seed, progress, prior,
+                 temperature)
+    return folder
+
+
+def _collect(env_id: str, episodes: int, max_steps: int, dataset_id: str,
+             policy: str | TrainedRun, seed: int, progress: Progress | None,
+             prior: TrainedRun | None, temperature: float) -> None:
+    import minari
+
     family = env_family(env_id)
     env = make_env(env_id)
     try:
         env.action_space.seed(seed)
-        if policy in POLICIES:
+        if isinstance(policy, str):
             act = lambda observation, episode, step: env.action_space.sample()  # noqa: E731
         else:
             from mocapkit.offline.rollout import TrainedActor
@@ -115,20 +131,40 @@ def collect(env_id: str, episodes: int, max_steps: int, dataset_id: str, policy:
                                             record_info))
             if progress:
                 progress(index + 1, episodes)
-        with warnings.catch_warnings():  # Minari nags about unset optional metadata
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(), staged_minari_dataset(dataset_id):
+            warnings.simplefilter("ignore")  # Minari nags about unset optional metadata
             minari.create_dataset_from_buffers(
                 dataset_id, buffers, env=env, algorithm_name=(
-                    "random policy" if policy in POLICIES else
-                    f"mocapkit train bc policy {Path(policy).name}"
-                    + (f" with prior {Path(prior).name}" if prior else "")),
+                    "random policy" if isinstance(policy, str) else
+                    f"mocapkit train bc policy {policy.run.name}"
+                    + (f" with prior {prior.run.name}" if prior else "")),
                 author="mocapkit d4rl collect", description=(
                     f"{episodes} episodes of at most {max_steps} steps of {env_id} with the "
-                    f"policy {policy}, seed {seed} (mocapkit d4rl collect)."),
+                    f"policy {policy if isinstance(policy, str) else policy.run}, seed {seed} "
+                    "(mocapkit d4rl collect)."),
                 requirements=_requirements())
     finally:
         env.close()
-    return folder
+
+
+@contextlib.contextmanager
+def staged_minari_dataset(dataset_id: str) -> Iterator[None]:
+    """Minari writes the dataset ``dataset_id`` inside the block into a hidden staging root
+    (``$MINARI_DATASETS_PATH`` pointed there); it is moved under the real root only when the
+    block completes, so an interrupted write leaves nothing under the id."""
+    folder = minari_root() / dataset_id
+    staging = make_staging_dir(folder)
+    saved = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staging)
+    try:
+        yield
+        os.replace(staging / dataset_id, folder)
+    finally:
+        if saved is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = saved
+        discard_staging(staging)
 
 
 def _collect_episode(env, episode_id: int, seed: int, max_steps: int, policy, record_info):
@@ -224,6 +260,7 @@ def resolve_source(source: str | Path) -> MinariSource:
     return MinariSource(str(dataset_id), data_path)
 
 
+@writes("out")
 def import_minari(source: str | Path, out: str | Path, shard_bytes: int = DEFAULT_SHARD_BYTES,
                   progress: Progress | None = None) -> Manifest:
     """Write the Minari dataset ``source`` (see `resolve_source`) as the ``offline`` dataset

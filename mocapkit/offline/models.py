@@ -1,12 +1,15 @@
 """The jointly trained encoder + behaviour-cloning policy of the offline experiments (C.6).
 
 The encoder q(z | s_{t+1..t+5}) maps the next F = 5 observations (the ``observation`` field
-only, normalised with the dataset statistics, flattened) to a diagonal Gaussian latent (8-d
-AntMaze, 10-d Kitchen) through a 2 x 256 MLP. The policy pi(s, tanh z) is a 4 x 256 ReLU MLP
-over the current observation (Kitchen: the current and last 3, stacked) and the squashed latent,
-with D2RL skip connections (every hidden layer after the first also sees the input); it outputs
-the action. As for the motion VAE, latents live in tanh space: ``encode`` returns the pre-tanh
-posterior, the policy (and the prior, and ``mocapkit encode``'s ``latent``) sees tanh(z).
+only, normalized with the dataset statistics, flattened) and their mask (which of them are real:
+past an episode's end its last observation is repeated) to a diagonal Gaussian latent (8-d
+AntMaze, 10-d Kitchen) through a 2 x 256 MLP. Runs made before the mask was an input
+(``future_mask`` false in their config) load and encode as they did. The policy pi(s, tanh z)
+is a 4 x 256 ReLU MLP over the current observation (Kitchen: the current and last 3, stacked)
+and the squashed latent, with D2RL skip connections (every hidden layer after the first also
+sees the input); it outputs the action. As for the motion VAE, latents live in tanh space:
+``encode`` returns the pre-tanh posterior, the policy (and the prior, and ``mocapkit encode``'s
+``latent``) sees tanh(z).
 
 Loss per batch (documented choice; the paper gives no more detail): ``loss = bc + kl_weight *
 kl`` with ``bc`` = mean over the batch of ||pi(s, tanh z) - a||^2 (summed over action
@@ -22,22 +25,23 @@ from __future__ import annotations
 
 import typing
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from mocapkit.checks import at_least, check_fields, one_of
 from mocapkit.errors import UsageError
 from mocapkit.models.losses import gaussian_kl
+from mocapkit.models.mlp import D2RLMLP
+from mocapkit.normalization import OBSERVATION_STD_FLOOR, floored_std
 from mocapkit.offline.steps import ACTION_FEATURE, OBSERVATION_FEATURE
 from mocapkit.shards.dataset import Dataset
-from mocapkit.train.config import TrainConfig, register_config, replace_config
+from mocapkit.train.config import NORMALIZATIONS, TrainConfig, replace_config
 
 _LOG_STD_RANGE = (-10.0, 2.0)
-# Observation std floor (environment units: m, rad, m/s, rad/s). Elements that barely move in
-# the data (an untouched Kitchen object: std ~1e-6 from sensor noise) would otherwise be scaled
-# up 1e6-fold and swamp the policy when an evaluation episode moves them.
-MIN_OBSERVATION_STD = 1e-2
+BC_ENVS = ("antmaze", "kitchen")
 
 
 @dataclass
@@ -55,9 +59,18 @@ class BCModelConfig:
     encoder_hidden: int = 256
     encoder_layers: int = 2
     kl_weight: float = 1e-3
+    future_mask: bool = True  # the encoder also sees which future observations are real
+
+    LEGACY_DEFAULTS: typing.ClassVar[dict[str, Any]] = {"future_mask": False}
+    """Values of settings that config.json files written before them lack."""
+
+    def __post_init__(self) -> None:
+        check_fields(self, observation_dim=at_least(0), action_dim=at_least(0),
+                     latent_dim=at_least(1), history=at_least(1), future=at_least(1),
+                     hidden=at_least(1), layers=at_least(1), encoder_hidden=at_least(1),
+                     encoder_layers=at_least(1), kl_weight=at_least(0.0))
 
 
-@register_config
 @dataclass
 class BCTrainConfig(TrainConfig):
     """`train bc` (App. C.6): 0.2M steps, batch 256, Adam 3e-4 (no warm-up)."""
@@ -67,10 +80,16 @@ class BCTrainConfig(TrainConfig):
     batch_size: int = 256
     lr: float = 3e-4
     warmup_steps: int = 0
+    normalization: str = "train-split"  # observation statistics of: train-split | dataset
     data: str | None = None  # the offline dataset trained on (absolute path; set by `train_bc`)
     model: BCModelConfig = field(default_factory=BCModelConfig)
 
     kind: typing.ClassVar[str] = "bc"
+    LEGACY_DEFAULTS: typing.ClassVar[dict[str, Any]] = {"normalization": "dataset"}
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_fields(self, env=one_of(*BC_ENVS), normalization=one_of(*NORMALIZATIONS))
 
 
 @dataclass
@@ -113,29 +132,12 @@ def resolve_bc_config(config: BCTrainConfig, dataset: Dataset) -> BCTrainConfig:
                                          action_dim=action.shape[0]))
 
 
-class SkipMLP(nn.Module):
-    """``layers`` x ``hidden`` ReLU MLP with D2RL skips: hidden layer i > 0 sees [h, x]."""
-
-    def __init__(self, in_dim: int, out_dim: int, hidden: int, layers: int):
-        super().__init__()
-        self.hidden = nn.ModuleList(
-            [nn.Linear(in_dim, hidden)] +
-            [nn.Linear(hidden + in_dim, hidden) for _ in range(layers - 1)])
-        self.out = nn.Linear(hidden, out_dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        h = torch.relu(self.hidden[0](x))
-        for layer in self.hidden[1:]:
-            h = torch.relu(layer(torch.cat([h, x], -1)))
-        return self.out(h)
-
-
 class OfflineBC(nn.Module):
     """Encoder q(z | next F observations) and policy pi(a | last H observations, tanh z).
 
-    Takes raw observations (float32, (..., D)) and normalises them with the buffers
+    Takes raw observations (float32, (..., D)) and normalizes them with the buffers
     ``observation_mean`` / ``observation_std`` (dataset statistics, in the state dict), so a
-    checkpoint carries its normalisation. No dropout or batch norm: train and eval mode agree.
+    checkpoint carries its normalization. No dropout or batch norm: train and eval mode agree.
     """
 
     def __init__(self, config: BCModelConfig):
@@ -147,37 +149,47 @@ class OfflineBC(nn.Module):
         dim = config.observation_dim
         self.register_buffer("observation_mean", torch.zeros(dim))
         self.register_buffer("observation_std", torch.ones(dim))
-        self.encoder = SkipMLP(config.future * dim, 2 * config.latent_dim,
-                               config.encoder_hidden, config.encoder_layers)
-        self.policy = SkipMLP(config.history * dim + config.latent_dim, config.action_dim,
-                              config.hidden, config.layers)
+        mask_inputs = config.future if config.future_mask else 0
+        self.encoder = D2RLMLP(config.future * dim + mask_inputs, config.encoder_hidden,
+                               config.encoder_layers, 2 * config.latent_dim, activation="relu",
+                               input_norm=False)
+        self.policy = D2RLMLP(config.history * dim + config.latent_dim, config.hidden,
+                              config.layers, config.action_dim, activation="relu",
+                              input_norm=False)
 
     def set_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
-        """Observation mean and std (D,); std is floored at `MIN_OBSERVATION_STD`."""
+        """Observation mean and std (D,); std is floored at `OBSERVATION_STD_FLOOR`."""
         self.observation_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-        self.observation_std.copy_(torch.as_tensor(np.maximum(std, MIN_OBSERVATION_STD),
+        self.observation_std.copy_(torch.as_tensor(floored_std(std, OBSERVATION_STD_FLOOR),
                                                    dtype=torch.float32))
 
-    def _normalise(self, observations: Tensor) -> Tensor:
+    def _normalize(self, observations: Tensor) -> Tensor:
         return (observations - self.observation_mean) / self.observation_std
 
-    def encode(self, future_observations: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, F, D) raw next observations -> posterior (mean, std), each (B, latent_dim),
-        pre-tanh. Deterministic; the latent of a step is tanh(mean)."""
-        flat = self._normalise(future_observations).flatten(-2)
+    def encode(self, future_observations: Tensor, future_mask: Tensor | None = None
+               ) -> tuple[Tensor, Tensor]:
+        """(B, F, D) raw next observations and their (B, F) bool mask (None: all real) ->
+        posterior (mean, std), each (B, latent_dim), pre-tanh. Deterministic; the latent of a
+        step is tanh(mean)."""
+        flat = self._normalize(future_observations).flatten(-2)
+        if self.config.future_mask:
+            if future_mask is None:
+                future_mask = torch.ones(flat.shape[:-1] + (self.config.future,),
+                                         dtype=torch.bool, device=flat.device)
+            flat = torch.cat([flat, future_mask.to(flat.dtype)], -1)
         mean, log_std = self.encoder(flat).chunk(2, -1)
         return mean, log_std.clamp(*_LOG_STD_RANGE).exp()
 
     def act(self, observation_stack: Tensor, latent: Tensor) -> Tensor:
         """(B, H, D) raw observations (oldest first, current last) and (B, Z) latents in tanh
         space (-1, 1) -> (B, A) actions."""
-        flat = self._normalise(observation_stack).flatten(-2)
+        flat = self._normalize(observation_stack).flatten(-2)
         return self.policy(torch.cat([flat, latent], -1))
 
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Terms on an `OfflineSteps` batch: ``loss`` (to minimise), ``bc``, ``kl`` and
         ``action_error`` (mean ||pi(s, tanh z) - a||, detached)."""
-        mean, std = self.encode(batch["future"])
+        mean, std = self.encode(batch["future"], batch["future_mask"])
         z = mean + std * torch.randn_like(std)
         error = self.act(batch["history"], torch.tanh(z)) - batch["actions"]
         bc = error.square().sum(-1).mean()
@@ -186,15 +198,21 @@ class OfflineBC(nn.Module):
                 "action_error": error.detach().norm(dim=-1).mean()}
 
 
-def build_bc_model(config: BCTrainConfig, dataset: Dataset) -> OfflineBC:
-    """An `OfflineBC` for ``dataset`` (dims resolved from it), normalised with its
-    ``observation`` statistics, initialised from ``config.seed`` (global RNG untouched)."""
+def build_bc_model(config: BCTrainConfig, dataset: Dataset, train_steps=None) -> OfflineBC:
+    """An `OfflineBC` for ``dataset`` (dims resolved from it), normalized with the observation
+    statistics of ``train_steps`` (an `OfflineSteps`: the training split, when
+    ``config.normalization`` is ``train-split``) or of the whole dataset, initialized from
+    ``config.seed`` (global RNG untouched)."""
     config = resolve_bc_config(config, dataset)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = OfflineBC(config.model)
-    stats = dataset.stats(OBSERVATION_FEATURE)
-    model.set_normalization(stats.mean, stats.std)
+    if config.normalization == "train-split" and train_steps is not None:
+        mean, std = train_steps.observation_statistics()
+    else:
+        stats = dataset.stats(OBSERVATION_FEATURE)
+        mean, std = stats.mean, stats.std
+    model.set_normalization(mean, std)
     return model
 
 
@@ -208,7 +226,7 @@ def action_errors(model: OfflineBC, steps, batch_size: int = 4096) -> dict[str, 
     for first in range(0, len(steps), batch_size):
         batch = steps.batch(np.arange(first, min(first + batch_size, len(steps))))
         batch = {k: v.to(device) for k, v in batch.items()}
-        mean, _ = model.encode(batch["future"])
+        mean, _ = model.encode(batch["future"], batch["future_mask"])
         error = model.act(batch["history"], torch.tanh(mean)) - batch["actions"]
         error_sum += float(error.norm(dim=-1).sum())
         zero_sum += float(batch["actions"].norm(dim=-1).sum())

@@ -4,7 +4,7 @@ Every trainer's config derives from `TrainConfig` (the fields the ``train`` comm
 ``--steps --batch-size --lr --seed --device``, and ``--val-clips`` where a trainer splits its
 data) and nests its model config. A run writes the resolved config as ``RUN/config.json``
 (`config_to_dict`, with a ``kind`` tag); `config_from_dict` rebuilds the dataclass and rejects
-unknown keys.
+unknown keys (`mocapkit.runs` maps every ``kind`` to its class).
 """
 
 from __future__ import annotations
@@ -14,9 +14,14 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.errors import UsageError
 from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
+
+NORMALIZATIONS = ("train-split", "dataset")
+"""Where input statistics come from: the training split only (validation frames unseen), or the
+whole dataset's manifest (runs made before the split statistics)."""
 
 
 @dataclass
@@ -36,8 +41,23 @@ class TrainConfig:
     log_every: int = 10  # steps between log.csv rows
     eval_every: int = 0  # steps between validation passes (0: only at the end)
     num_workers: int = 0  # DataLoader worker processes for dataset batches
+    threads: int = 0  # torch threads per process; 0: the thread rule (`mocapkit.threads`)
+    threads_chosen: int | None = None  # what the thread rule chose when the run (re)started
 
     kind: typing.ClassVar[str] = "train"
+    large_work: typing.ClassVar[bool] = True
+    """Whether a step is large enough to use several threads (the thread rule)."""
+    step_unit: typing.ClassVar[str] = "optimizer steps"
+    """What a step is (the x axis of RUN/curves.png)."""
+    draws_own_curves: typing.ClassVar[bool] = False
+    """The trainer writes RUN/curves.png itself (else `train` draws it from log.csv)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),
+                     warmup_steps=at_least(0), grad_clip=optional(above(0.0)),
+                     device=one_of("auto", "cpu", "cuda"), checkpoint_every=at_least(1),
+                     keep_checkpoints=at_least(0), log_every=at_least(1),
+                     eval_every=at_least(0), num_workers=at_least(0), threads=at_least(0))
 
     @property
     def samples_per_step(self) -> int:
@@ -52,10 +72,17 @@ class VAETrainConfig(TrainConfig):
     steps: int = 100_000
     batch_size: int = 128
     window: int = 256  # frames per training window (the caller builds its windows with it)
+    normalization: str = "train-split"  # feature statistics of: train-split | dataset
     data: str | None = None  # the motion dataset trained on (absolute path; `--resume` reads it)
     model: VAEConfig = field(default_factory=VAEConfig)
 
     kind: typing.ClassVar[str] = "vae"
+    LEGACY_DEFAULTS: typing.ClassVar[dict[str, Any]] = {"normalization": "dataset"}
+    """Runs written before a setting existed behaved as these values."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_fields(self, window=at_least(1), normalization=one_of(*NORMALIZATIONS))
 
 
 @dataclass
@@ -71,16 +98,6 @@ class PriorTrainConfig(TrainConfig):
     kind: typing.ClassVar[str] = "prior"
 
 
-CONFIG_KINDS: dict[str, type] = {cls.kind: cls for cls in (VAETrainConfig, PriorTrainConfig)}
-"""``kind`` tag of config.json -> config class; later trainers register theirs here."""
-
-
-def register_config(cls: type) -> type:
-    """Class decorator adding a trainer config class to `CONFIG_KINDS` under ``cls.kind``."""
-    CONFIG_KINDS[cls.kind] = cls
-    return cls
-
-
 def config_to_dict(config: Any) -> dict[str, Any]:
     """The resolved config as JSON-ready data, with its ``kind`` at the top level."""
     data = dataclasses.asdict(config)
@@ -88,22 +105,25 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return data
 
 
-def config_from_dict(data: dict[str, Any], cls: type | None = None) -> Any:
-    """Rebuild a config dataclass (``cls`` or the one named by ``data["kind"]``)."""
-    data = dict(data)
+RENAMED_SETTINGS = {"torch_threads": "threads"}
+"""Settings renamed since runs were first written (old name -> new), so old config.json files
+still load."""
+
+
+def config_from_dict(data: dict[str, Any], cls: type) -> Any:
+    """Rebuild the config dataclass ``cls`` from its JSON form (``data["kind"]`` must match)."""
+    data = {RENAMED_SETTINGS.get(key, key): value for key, value in data.items()}
     kind = data.pop("kind", None)
-    if cls is None:
-        if kind not in CONFIG_KINDS:
-            raise UsageError(f"unknown config kind {kind!r} (known: {sorted(CONFIG_KINDS)})")
-        cls = CONFIG_KINDS[kind]
-    elif kind is not None and kind != cls.kind:
-        raise UsageError(f"config is for {kind!r}, expected {cls.kind!r}")
+    if kind is not None and kind != cls.kind:
+        raise UsageError(f"the run is a {kind} run, not a {cls.kind} run")
     return _build(cls, data)
 
 
 def _build(cls: type, data: dict[str, Any]) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
+    legacy = getattr(cls, "LEGACY_DEFAULTS", {})  # settings newer than the stored file
+    data = {**{k: v for k, v in legacy.items() if k not in data}, **data}
     unknown = set(data) - fields
     if unknown:
         raise UsageError(f"{cls.__name__}: unknown settings {sorted(unknown)}")

@@ -26,13 +26,14 @@ import torch
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, is_occupied, read_json, write_json_atomic
+from mocapkit.outputs import check_not_being_written, pause_for_tests
 from mocapkit.train.config import config_from_dict, config_to_dict
 
 FINAL = "final.pt"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
 RESUMABLE_CHANGES = frozenset({"steps", "checkpoint_every", "log_every", "eval_every",
                                "keep_checkpoints", "num_workers", "device", "data", "latents",
-                               "torch_threads", "eval_envs"})
+                               "threads", "threads_chosen", "torch_threads", "eval_envs"})
 """Settings a resumed run may change without changing its results (input paths included: a
 moved dataset is still checked by its manifest hash, the checkpoint's provenance)."""
 
@@ -70,7 +71,7 @@ class RunDir:
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.config_path, config_to_dict(config))
 
-    def read_config(self, cls: type | None = None) -> Any:
+    def read_config(self, cls: type) -> Any:
         if not self.config_path.exists():
             raise UsageError(f"{self.path}: not a run directory (no config.json)")
         return config_from_dict(read_json(self.config_path), cls)
@@ -89,7 +90,9 @@ class RunDir:
         return self.checkpoints / FINAL
 
     def finished_checkpoint(self) -> Path:
-        """``final.pt`` of a finished run; UsageError when training has not finished."""
+        """``final.pt`` of a finished run; UsageError when training has not finished or the run
+        is being trained right now (`OutputLocked`)."""
+        check_not_being_written(self.path)
         if not self.final_checkpoint.exists():
             raise UsageError(f"{self.path}: no checkpoints/final.pt (training not finished; "
                              "continue it with --resume)")
@@ -111,6 +114,7 @@ class RunDir:
         torch.save(state, buffer)
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
+            pause_for_tests("checkpoint")
         for old in self.step_checkpoints()[:-keep] if keep > 0 else self.step_checkpoints():
             old.unlink()
         return path
