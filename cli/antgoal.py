@@ -7,16 +7,26 @@ from pathlib import Path
 
 import typer
 
-from mocapkit.cli.common import reports_errors
-from mocapkit.cli.train import DEVICE, LR, OUT, RESUME, SEED, print_metrics, resolve_run
+from mocapkit.cli.common import command
+from mocapkit.cli.train import (
+    DEVICE,
+    KEEP_CHECKPOINTS,
+    LR,
+    OUT,
+    RESUME,
+    SEED,
+    THREADS,
+    resolve_run,
+    run_trainer,
+)
 
-DEFAULT_SAMPLES = 30e6
+DEFAULT_SAMPLES = 30_000_000
 
 
-@reports_errors
+@command(writes=True)
 def train_antgoal(
     out: Path = OUT, resume: Path = RESUME,
-    samples: float = typer.Option(None, "--samples", min=1, help="Environment steps in total "
+    samples: int = typer.Option(None, "--samples", min=1, help="Environment steps in total "
                                   "(rounded up to whole PPO iterations; default 30M). With "
                                   "--resume: the new total."),
     seed: int = SEED, envs: int = typer.Option(None, "--envs", min=1, help="Ants stepped "
@@ -29,9 +39,9 @@ def train_antgoal(
                                     help="Minibatches per pass."),
     hidden: int = typer.Option(None, "--hidden", min=1, help="Units per hidden layer."),
     layers: int = typer.Option(None, "--layers", min=1, help="Hidden layers."),
-    eval_every: float = typer.Option(None, "--eval-every", min=1, help="Environment steps "
+    eval_every: int = typer.Option(None, "--eval-every", min=1, help="Environment steps "
                                      "between evaluations (rounded to whole iterations)."),
-    checkpoint_every: float = typer.Option(None, "--checkpoint-every", min=1,
+    checkpoint_every: int = typer.Option(None, "--checkpoint-every", min=1,
                                            help="Environment steps between checkpoints "
                                                 "(rounded to whole iterations)."),
     eval_goals: int = typer.Option(None, "--eval-goals", min=1, help="Fixed-seed goals per "
@@ -47,6 +57,7 @@ def train_antgoal(
                                     "penalty) when its torso's up axis has a world z below "
                                     "this (default 0: past horizontal; 0.5: tilted past "
                                     "60 deg)."),
+    keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
 ) -> None:
     """Train the goal-reaching ant (PPO on N batched open-arena AntMaze ants).
 
@@ -59,9 +70,10 @@ def train_antgoal(
     (also a finished one, with a larger --samples) with --resume RUN. The policy loads with
     ``mocapkit.rl.goal_policy.load_antgoal_policy(RUN or RUN/best)``.
 
-    Example: mocapkit train antgoal --out runs/antgoal --samples 20e6
+    Example: mocapkit train antgoal --out runs/antgoal --samples 6000000
     """
-    from mocapkit.rl.antgoal import AntGoalTrainConfig, train_antgoal as train
+    from mocapkit.rl.antgoal import AntGoalData, AntGoalTrainConfig, train_antgoal
+    from mocapkit.runs import load_run
     from mocapkit.train.config import replace_config
     from mocapkit.train.run_dir import RunDir
 
@@ -73,7 +85,7 @@ def train_antgoal(
     per = ppo.steps_per_iteration
     per_iteration = (envs or base.batch_size) * ppo.unroll
 
-    def whole(value: float | None, default: float | None) -> int | None:
+    def whole(value: int | None, default: int | None) -> int | None:
         """Loop steps of the whole iterations nearest ``value`` samples (None: keep)."""
         value = value if value is not None else (None if resumed else default)
         return None if value is None else max(1, round(value / per_iteration)) * per
@@ -82,18 +94,24 @@ def train_antgoal(
     config = replace_config(
         base, ppo=ppo, task=task, batch_size=envs, lr=lr, seed=seed, device=device,
         steps=None if total is None else -(-int(total) // per_iteration) * per,
-        eval_every=whole(eval_every, 1e6), checkpoint_every=whole(checkpoint_every, 2.5e5),
+        eval_every=whole(eval_every, 1_000_000), checkpoint_every=whole(checkpoint_every, 250_000),
         log_every=None if resumed else 5 * per, eval_goals=eval_goals, eval_steps=eval_steps,
-        init_from=str(init_from.resolve()) if init_from is not None else None)
+        init_from=str(init_from.resolve()) if init_from is not None else None,
+        keep_checkpoints=keep_checkpoints, threads=threads)
     given = {"--out": out, "--resume": resume, "--samples": samples, "--seed": seed,
              "--envs": envs, "--lr": lr, "--device": device, "--unroll": unroll,
              "--epochs": epochs, "--minibatches": minibatches, "--hidden": hidden,
              "--layers": layers, "--eval-every": eval_every,
              "--checkpoint-every": checkpoint_every, "--eval-goals": eval_goals,
              "--eval-steps": eval_steps, "--init-from": init_from,
-             "--flip-penalty": flip_penalty, "--flip-up-z": flip_up_z}
+             "--flip-penalty": flip_penalty, "--flip-up-z": flip_up_z,
+             "--keep-checkpoints": keep_checkpoints, "--threads": threads}
     command = shlex.join(["mocapkit", "train", "antgoal"] + [
         str(part) for flag, value in given.items() if value is not None
         for part in (flag, f"{value:g}" if isinstance(value, float) else value)])
-    metrics = train(config, run, resume=resumed, command=command)
-    print_metrics(run, metrics)
+    # a warm-started run's provenance names its start, also when it is resumed
+    start = (load_run(config.init_from, expect="antgoal", flag="--init-from ")
+             if config.init_from else None)
+    data = AntGoalData(init_from=start, command=command)
+    run_trainer(lambda ctx: train_antgoal(config, run, resume=resumed, data=data, ctx=ctx), run,
+                config.device)

@@ -7,8 +7,8 @@ import sys
 import typer
 
 from mocapkit import __version__
-from mocapkit.cli import antgoal
 from mocapkit.cli import (
+    antgoal,
     convert,
     d4rl,
     datasets,

@@ -33,9 +33,9 @@ def collect(
     max_steps: int = typer.Option(..., "--max-steps", "-T", min=1, help="Steps per episode at "
                                   "most (the env's time limit or termination may end it first)."),
     dataset_id: str = DATASET_ID,
-    policy: str = typer.Option("random", "--policy", help="Action source: random (uniform "
-                               "over the action space) or a `train bc` RUN (a random latent "
-                               "per episode, or latents from --prior)."),
+    policy: str = typer.Option(None, "--policy", help="Action source: random (uniform "
+                               "over the action space; the default) or a `train bc` RUN (a "
+                               "random latent per episode, or latents from --prior)."),
     prior: Path = typer.Option(None, "--prior", help="A `train prior` run on the policy's "
                                "latents: sample the latents from it."),
     temperature: float = typer.Option(1.0, "--temperature", help="Prior sampling temperature."),
@@ -53,7 +53,8 @@ def collect(
     from mocapkit.pipelines.offline import collect_episodes
 
     with progress_bar("collecting", "episodes") as progress:
-        folder = collect_episodes(env_id, episodes, max_steps, dataset_id, policy=policy,
+        folder = collect_episodes(env_id, episodes, max_steps, dataset_id,
+                                  policy=policy or "random",
                                   prior=str(prior) if prior else None, seed=seed or 0,
                                   progress=progress, temperature=temperature)
     console.print(f"collected {episodes} episodes of {env_id} -> Minari dataset {dataset_id} "
@@ -74,9 +75,10 @@ def generate(
     samples: int = typer.Option(..., "--samples", min=1, help="Environment steps in all (D4RL: "
                                 "1,000,000 = 1,000 episodes of 1,000 steps)."),
     dataset_id: str = DATASET_ID,
-    policy: str = typer.Option("random", "--policy", help="random (uniform actions) or a "
-                               "goal-reaching ant policy RUN (mocapkit.rl.antgoal); the policy "
-                               "mocapkit ships becomes the default once it is packaged."),
+    policy: str = typer.Option(None, "--policy", help="shipped (the goal-reaching ant "
+                               "mocapkit ships, mocapkit/assets/antgoal; the default), random "
+                               "(uniform actions), or a `train antgoal` RUN or policy "
+                               "directory."),
     seed: int = typer.Option(None, "--seed", min=0, help="Episode i resets with seed + i "
                              "(default 0) and draws its noise from its own generator."),
     envs: int = typer.Option(None, "--envs", min=1, help="Environments stepped in parallel "
@@ -101,7 +103,7 @@ def generate(
     Example: mocapkit d4rl generate antmaze --maze medium --mode diverse --samples 1000000
     --dataset-id local/antmaze-medium-diverse-v1 --envs 2
     """
-    from mocapkit.offline.generate import GenerateConfig
+    from mocapkit.offline.generate import SHIPPED_POLICY, GenerateConfig
     from mocapkit.offline.generate import generate as run_generate
     from mocapkit.progress import Progress
 
@@ -110,7 +112,7 @@ def generate(
                  if family == "kitchen" else "")
         raise UsageError(f"d4rl generate makes antmaze datasets, not {family!r}{extra}")
     config = GenerateConfig(maze=maze, dataset_id=dataset_id, samples=samples, mode=mode,
-                            policy=policy, seed=seed or 0, envs=envs or 1,
+                            policy=policy or SHIPPED_POLICY, seed=seed or 0, envs=envs or 1,
                             action_noise=action_noise,
                             split_on_success=split_on_success)
     bar = Progress("generating", samples, unit="samples")

@@ -19,6 +19,8 @@ from mocapkit.highlevel.config import HighLevelTrainConfig
 from mocapkit.highlevel.trainer import load_highlevel
 from mocapkit.offline.models import BCTrainConfig
 from mocapkit.offline.training import load_bc
+from mocapkit.rl.antgoal import AntGoalTrainConfig
+from mocapkit.rl.goal_policy import load_antgoal
 from mocapkit.rl.lowlevel import LowLevelTrainConfig
 from mocapkit.rl.policy import load_lowlevel
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
@@ -40,6 +42,7 @@ RUN_KINDS: dict[str, RunKind] = {
     "bc": RunKind(BCTrainConfig, load_bc, "train bc"),
     "lowlevel": RunKind(LowLevelTrainConfig, load_lowlevel, "train lowlevel"),
     "highlevel": RunKind(HighLevelTrainConfig, load_highlevel, "train highlevel"),
+    "antgoal": RunKind(AntGoalTrainConfig, load_antgoal, "train antgoal"),
 }
 
 

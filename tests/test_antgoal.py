@@ -12,21 +12,27 @@ import math
 import numpy as np
 import pytest
 import torch
-from cli_helpers import read_log
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
 from mocapkit.envs.ant import FRAME_SKIP, AntBatch, ant_xml_path
 from mocapkit.envs.antgoal import (
-    AntGoalConfig, AntGoalEnv, evaluate_goal_reaching, sample_goal_offsets, torso_up_z,
+    AntGoalConfig,
+    AntGoalEnv,
+    evaluate_goal_reaching,
+    sample_goal_offsets,
+    torso_up_z,
 )
 from mocapkit.errors import UsageError
 from mocapkit.fileio import sha256_file
 from mocapkit.offline.envs import make_env
-from mocapkit.rl.antgoal import AntGoalTrainConfig, goal_features, train_antgoal
+from mocapkit.rl.antgoal import AntGoalData, AntGoalTrainConfig, goal_features, train_antgoal
 from mocapkit.rl.goal_policy import load_antgoal_policy, ship_policy, shipped_policy_path
 from mocapkit.rl.ppo import PPOConfig, RunningNorm, gae
+from mocapkit.runs import load_run
 from mocapkit.train.run_dir import RunDir, load_checkpoint
+
+from cli_helpers import read_log
 
 OPEN_MAP = [[0, 0, 0, 0, 0], [0, 0, 0, 0, 0], [0, 0, "r", 0, 0], [0, 0, 0, 0, "g"],
             [0, 0, 0, 0, 0]]
@@ -267,10 +273,10 @@ def tiny_config(**overrides) -> AntGoalTrainConfig:
 
 def test_resume_continues_exactly(tmp_path):
     config = tiny_config()
-    straight = train_antgoal(config, tmp_path / "straight", progress=False)
+    straight = train_antgoal(config, tmp_path / "straight")
     per = config.ppo.steps_per_iteration
-    train_antgoal(dataclasses.replace(config, steps=per), tmp_path / "parts", progress=False)
-    resumed = train_antgoal(config, tmp_path / "parts", resume=True, progress=False)
+    train_antgoal(dataclasses.replace(config, steps=per), tmp_path / "parts")
+    resumed = train_antgoal(config, tmp_path / "parts", resume=True)
     a = load_checkpoint(RunDir(tmp_path / "straight").final_checkpoint)["model"]
     b = load_checkpoint(RunDir(tmp_path / "parts").final_checkpoint)["model"]
     assert a.keys() == b.keys()
@@ -287,12 +293,13 @@ def test_resume_continues_exactly(tmp_path):
 
 def test_init_from_warm_starts_a_new_run(tmp_path):
     config = tiny_config()
-    train_antgoal(config, tmp_path / "first", progress=False)
+    train_antgoal(config, tmp_path / "first")
     first = load_checkpoint(RunDir(tmp_path / "first").final_checkpoint)
     warm = dataclasses.replace(config, steps=config.ppo.steps_per_iteration,
                                init_from=str(tmp_path / "first"),
                                task=dataclasses.replace(config.task, flip_penalty=500.0))
-    train_antgoal(warm, tmp_path / "warm", progress=False)
+    start = AntGoalData(init_from=load_run(tmp_path / "first"))
+    train_antgoal(warm, tmp_path / "warm", data=start)
     second = load_checkpoint(RunDir(tmp_path / "warm").final_checkpoint)
     assert second["provenance"]["init_from_sha256"] == sha256_file(
         RunDir(tmp_path / "first").final_checkpoint)
@@ -301,7 +308,7 @@ def test_init_from_warm_starts_a_new_run(tmp_path):
                                                    + config.samples_per_iteration)
     with pytest.raises(UsageError, match="do not fit"):
         train_antgoal(dataclasses.replace(warm, ppo=dataclasses.replace(config.ppo, hidden=8)),
-                      tmp_path / "misfit", progress=False)
+                      tmp_path / "misfit", data=start)
 
 
 def test_train_antgoal_cli_writes_a_loadable_run(tmp_path):
@@ -345,9 +352,8 @@ def test_training_improves_goal_reaching(tmp_path):
     per = ppo.steps_per_iteration
     config = AntGoalTrainConfig(steps=250 * per, checkpoint_every=250 * per,
                                 log_every=10 * per, eval_every=250 * per, device="cpu")
-    untrained = train_antgoal(dataclasses.replace(config, steps=per), tmp_path / "untrained",
-                              progress=False)
-    trained = train_antgoal(config, tmp_path / "trained", progress=False)
+    untrained = train_antgoal(dataclasses.replace(config, steps=per), tmp_path / "untrained")
+    trained = train_antgoal(config, tmp_path / "trained")
     assert trained["success_rate"] >= untrained["success_rate"] + 0.2
     assert trained["mean_final_distance"] <= untrained["mean_final_distance"] - 1.0
 

@@ -6,7 +6,6 @@ Real gymnasium-robotics AntMaze v4 environments and real Minari on small sizes; 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import multiprocessing
 import textwrap
@@ -19,6 +18,7 @@ from typer.testing import CliRunner
 from mocapkit import outputs
 from mocapkit.cli.app import app
 from mocapkit.errors import InputError, UsageError
+from mocapkit.fileio import sha256_file
 from mocapkit.offline.envs import make_env, make_env_from_spec
 from mocapkit.offline.generate import GenerateConfig, generate
 from mocapkit.offline.maze import (
@@ -31,6 +31,7 @@ from mocapkit.offline.maze import (
     start_and_goal_cells,
 )
 from mocapkit.offline.minari_io import import_minari
+from mocapkit.rl.goal_policy import shipped_policy_path
 from mocapkit.shards.dataset import Dataset
 
 runner = CliRunner()
@@ -49,7 +50,7 @@ GOOD_MAZE = """\
 
 def _config(dataset_id: str, **overrides) -> GenerateConfig:
     settings = dict(maze="medium", mode="diverse", samples=2 * T + 7, seed=11, envs=2,
-                    max_episode_steps=T)
+                    max_episode_steps=T, policy="random")
     settings.update(overrides)
     return GenerateConfig(dataset_id=dataset_id, **settings)
 
@@ -429,6 +430,22 @@ def test_the_policy_sees_the_observation_and_the_vector_to_its_waypoint(minari_r
     assert abs(noise.mean()) < 0.03 and 0.17 < noise.std() < 0.23  # N(0, 0.2^2), little clipped
 
 
+def test_the_shipped_policy_is_the_default_and_recorded_by_its_sha256(minari_root):
+    """GenerateConfig's default policy is the goal-reaching ant mocapkit ships: the metadata
+    names it with its weights' sha256, and it walks (a random ant stays within ~0.5 m)."""
+    config = GenerateConfig(maze="umaze", dataset_id="test/shipped-v1", samples=150,
+                            max_episode_steps=150, seed=3)
+    generate(config)
+    import minari
+
+    dataset = minari.load_dataset("test/shipped-v1")
+    record = dataset.storage.metadata["mocapkit_generate"]
+    assert record["policy"].startswith("shipped")
+    assert record["policy_sha256"] == sha256_file(shipped_policy_path() / "policy.pt")
+    xy = next(dataset.iterate_episodes()).observations["achieved_goal"]
+    assert np.linalg.norm(np.diff(xy, axis=0), axis=-1).sum() > 2.0
+
+
 def test_split_on_success_procedure(minari_root):
     config = _config("test/split-v0", envs=1, samples=50, split_on_success=True,
                      timeout_steps=9)
@@ -545,12 +562,11 @@ def test_cli_generate(minari_root, tmp_path):
             argv += ["--dataset-id", "cli/bad-v0"]
         bad = runner.invoke(app, argv)
         assert bad.exit_code == 2 and message in " ".join(bad.output.split()), bad.output
-    if importlib.util.find_spec("mocapkit.rl.antgoal") is None:
-        run = tmp_path / "run"
-        run.mkdir()
-        bad = runner.invoke(app, ["d4rl", "generate", "antmaze", "--maze", "umaze", "--samples",
-                                  "5", "--dataset-id", "cli/bad-v0", "--policy", str(run)])
-        assert bad.exit_code == 2 and "mocapkit.rl.antgoal" in " ".join(bad.output.split())
+    not_a_run = tmp_path / "run"
+    not_a_run.mkdir()
+    bad = runner.invoke(app, ["d4rl", "generate", "antmaze", "--maze", "umaze", "--samples",
+                              "5", "--dataset-id", "cli/bad-v0", "--policy", str(not_a_run)])
+    assert bad.exit_code == 1 and "nor a train antgoal run" in " ".join(bad.output.split())
     bad_file = tmp_path / "bad.txt"
     bad_file.write_text(textwrap.dedent("""\
         #####

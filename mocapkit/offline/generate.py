@@ -43,7 +43,7 @@ import numpy as np
 
 from mocapkit import __version__
 from mocapkit.errors import InputError, UsageError
-from mocapkit.fileio import sha256_bytes, sha256_file
+from mocapkit.fileio import sha256_bytes
 from mocapkit.offline.env_pool import (
     ACHIEVED_GOAL,
     ACTION_SIZE,
@@ -70,6 +70,7 @@ from mocapkit.outputs import discard_staging, install_staged_dir, make_staging_d
 PROCEDURE_V1 = "Minari AntMaze v1 (continuing task, fixed goal, 1000-step episodes)"
 PROCEDURE_SPLIT = ("pre-v1 success split (new goal at each success, an episode per success, "
                    "reset after timeout_steps steps without one)")
+SHIPPED_POLICY = "shipped"  # the --policy that names the goal-reaching ant mocapkit ships
 _CHUNK = 1000  # steps of random numbers drawn at a time per environment
 
 Progress = Callable[[int, int, int], None]  # (samples done, samples in all, successful episodes)
@@ -91,7 +92,7 @@ class GenerateConfig:
     dataset_id: str  # Minari id to create under $MINARI_DATASETS_PATH
     samples: int  # environment steps in all (v1: ceil(samples / 1000) episodes)
     mode: str = "diverse"  # diverse | play
-    policy: str = "random"  # random (uniform actions) | a goal-reaching policy run
+    policy: str = "shipped"  # shipped (the packaged goal-reaching ant) | random | a policy run
     seed: int = 0
     envs: int = 1  # environments stepped in parallel processes
     action_noise: float = 0.2  # std of the Gaussian added to every action before clipping
@@ -180,31 +181,22 @@ def _check(config: GenerateConfig) -> None:
 
 
 def load_policy(spec: str) -> tuple[GoalPolicy | None, dict]:
-    """``random`` -> (None, record); a policy run -> (`mocapkit.rl.antgoal` policy, record
-    with its path and sha256)."""
+    """``random`` -> (None, record); ``shipped`` (the goal-reaching ant mocapkit ships,
+    `mocapkit.rl.goal_policy.shipped_policy_path`) or a policy directory / finished
+    ``train antgoal`` run -> (its `GoalReachingPolicy`, record with its path and the sha256 of
+    its weights file)."""
+    from mocapkit.rl.goal_policy import load_antgoal_policy, shipped_policy_path
+
     if spec == "random":
         return None, {"policy": "random", "policy_sha256": None}
-    path = Path(spec)
+    path = shipped_policy_path() if spec == SHIPPED_POLICY else Path(spec)
     if not path.exists():
-        raise UsageError(f"--policy {spec}: no such file or directory (use random or a "
-                         "goal-reaching policy run)")
-    try:
-        from mocapkit.rl.antgoal import load_antgoal_policy
-    except ImportError:
-        raise UsageError("--policy RUN needs mocapkit.rl.antgoal (the goal-reaching ant "
-                         "policy), which this mocapkit does not have yet; use --policy "
-                         "random") from None
-    return load_antgoal_policy(path), {"policy": str(path.resolve()),
-                                       "policy_sha256": tree_sha256(path)}
-
-
-def tree_sha256(path: Path) -> str:
-    """sha256 of a file, or of a folder's sorted ``relative-path sha256`` lines."""
-    if path.is_file():
-        return sha256_file(path)
-    files = sorted(p for p in path.rglob("*") if p.is_file())
-    return sha256_bytes("\n".join(f"{p.relative_to(path)} {sha256_file(p)}"
-                                  for p in files).encode())
+        raise UsageError(f"--policy {spec}: no such file or directory (use shipped, random or "
+                         "a goal-reaching policy run)")
+    policy = load_antgoal_policy(path)
+    name = f"{SHIPPED_POLICY} ({path.resolve()})" if spec == SHIPPED_POLICY else str(
+        path.resolve())
+    return policy, {"policy": name, "policy_sha256": policy.checkpoint_sha256}
 
 
 # -- the collection loop ----------------------------------------------------------------------
@@ -489,8 +481,10 @@ def _metadata(config: GenerateConfig, maze: AntMaze, env_spec, policy_record: di
     eval_spec = dataclasses.replace(
         env_spec, kwargs={**env_spec.kwargs, "maze_map": maze.eval_map, "reset_target": False},
         max_episode_steps=config.max_episode_steps)
-    policy_name = Path(policy_record["policy"]).name if policy_record["policy"] != "random" \
-        else "uniform random actions"
+    name = policy_record["policy"]
+    policy_name = ("uniform random actions" if name == "random" else
+                   "mocapkit's shipped goal-reaching ant" if name.startswith(SHIPPED_POLICY)
+                   else Path(name).name)
     procedure = PROCEDURE_SPLIT if config.split_on_success else PROCEDURE_V1
     with warnings.catch_warnings():  # Minari nags about unset optional metadata
         warnings.simplefilter("ignore")

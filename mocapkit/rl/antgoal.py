@@ -40,18 +40,24 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from mocapkit.checks import at_least, check_fields
 from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
 from mocapkit.envs.antgoal import (
-    AntGoalConfig, AntGoalEnv, evaluate_continuing, evaluate_goal_reaching, evaluation_goals,
+    AntGoalConfig,
+    AntGoalEnv,
+    evaluate_continuing,
+    evaluate_goal_reaching,
+    evaluation_goals,
 )
 from mocapkit.errors import UsageError
-from mocapkit.fileio import read_json, sha256_file
+from mocapkit.fileio import read_json
 from mocapkit.rl.ppo import PPOConfig, PPOLearner, gae, gaussian_log_prob
-from mocapkit.train.config import TrainConfig, register_config
-from mocapkit.train.distributed import DistContext, setup_distributed
-from mocapkit.train.loop import LoopResult, prepare_run, train_loop
+from mocapkit.train.config import TrainConfig
+from mocapkit.train.distributed import DistContext
+from mocapkit.train.loop import train_loop
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.sampling import callable_batches, stream_seed
+from mocapkit.train.trainer import TrainedRun, train
 
 FEATURE_SIZE = 35
 ENV_STREAM, ROLLOUT_STREAM, SHUFFLE_STREAM = 2, 3, 4
@@ -104,7 +110,6 @@ class GoalActor(nn.Module):
 
 
 # -- configuration ----------------------------------------------------------------------------
-@register_config
 @dataclass
 class AntGoalTrainConfig(TrainConfig):
     """`train antgoal`. steps: loop steps = PPO iterations x ppo.epochs x ppo.minibatches
@@ -122,14 +127,19 @@ class AntGoalTrainConfig(TrainConfig):
     eval_goals: int = 100  # 0: no evaluation
     eval_seed: int = 1_000_003  # the evaluation's goals (fixed for every run)
     eval_steps: int = 500
-    torch_threads: int = 1  # 0: keep torch's default
+    threads: int = 1  # small-batch acting and updates: one thread (0: the thread rule)
     init_from: str | None = None  # a finished train antgoal run whose networks start this one
     ppo: PPOConfig = field(default_factory=PPOConfig)
     task: AntGoalConfig = field(default_factory=AntGoalConfig)
 
     kind: typing.ClassVar[str] = "antgoal"
+    large_work: typing.ClassVar[bool] = False  # 64 ants, small minibatches
+    step_unit: typing.ClassVar[str] = "PPO minibatch steps"
+    draws_own_curves: typing.ClassVar[bool] = True  # `write_curves`: success vs env samples
 
     def __post_init__(self) -> None:
+        super().__post_init__()
+        check_fields(self, eval_goals=at_least(0), eval_steps=at_least(1))
         per = self.ppo.steps_per_iteration
         samples = self.batch_size * self.ppo.unroll
         if samples % self.ppo.minibatches:
@@ -303,46 +313,37 @@ def evaluate_actor(actor: GoalActor, config: AntGoalTrainConfig, action_noise: f
 
 
 # -- training -----------------------------------------------------------------------------------
-def warm_start(learner: PPOLearner, run: str | Path) -> dict[str, str]:
-    """Load the networks and input normaliser of finished run ``run`` (checkpoints/final.pt)
-    into ``learner`` (same sizes); returns the provenance that ties the new run to them."""
-    path = RunDir(run).finished_checkpoint()
-    try:
-        learner.load_state_dict(load_checkpoint(path)["model"])
-    except RuntimeError as err:
-        raise UsageError(f"--init-from {run}: its networks do not fit this config "
-                         f"({str(err).splitlines()[0]})") from None
-    return {"init_from_sha256": sha256_file(path)}
-
-
 @dataclass
-class AntGoalFit:
-    learner: PPOLearner
-    result: LoopResult
-    evaluation: dict[str, float]  # the final policy's ({} off rank 0)
+class AntGoalData:
+    """What `fit_antgoal` starts from: the finished run whose networks (policy, value and
+    normaliser: its checkpoints/final.pt) warm-start this one (``--init-from``; None: fresh
+    networks; that checkpoint's sha256 is the new run's provenance) and the command to append to RUN/commands.txt."""
+
+    init_from: TrainedRun | None = None
+    command: str | None = None
 
 
-def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool = False,
-                  progress: bool = True, ctx: DistContext | None = None,
-                  command: str | None = None) -> dict[str, Any]:
-    """Train (or continue) a goal-reaching policy in run directory ``out``. Writes
-    RUN/metrics.json (final policy: success_rate, mean_steps_to_goal, ... and their
-    ``noisy_`` versions under N(0, 0.2^2) action noise; the best evaluated policy's as
-    ``best_*``), RUN/curves.png and RUN/best/. ``command`` is recorded in RUN/commands.txt.
-    Returns the metrics (rank 0; {} elsewhere)."""
+def fit_antgoal(config: AntGoalTrainConfig, data: AntGoalData, run: RunDir, ctx: DistContext
+                ) -> dict[str, Any]:
+    """Train (or continue) a goal-reaching policy in ``run`` (module docstring). Returns the
+    metrics (rank 0; {} elsewhere): the final policy's success_rate, mean_steps_to_goal, ...,
+    their ``noisy_`` versions under N(0, 0.2^2) action noise, ``continuing_*`` and the best
+    evaluated policy's as ``best_*``; writes RUN/best/ and RUN/curves.png."""
     from mocapkit.rl.goal_policy import export_policy
 
-    ctx = ctx or setup_distributed(config.device)
-    run = RunDir(out)
-    prepare_run(run, config, resume, ctx)
-    if ctx.is_main and command:
+    if ctx.is_main and data.command:
         with open(run.path / "commands.txt", "a") as handle:
-            handle.write(command.rstrip() + "\n")
-    if config.torch_threads > 0:
-        torch.set_num_threads(config.torch_threads)
+            handle.write(data.command.rstrip() + "\n")
     torch.manual_seed(config.seed)
     learner = build_learner(config)
-    provenance = warm_start(learner, config.init_from) if config.init_from else {}
+    provenance = {}
+    if data.init_from is not None:
+        try:
+            learner.load_state_dict(load_checkpoint(data.init_from.checkpoint)["model"])
+        except RuntimeError as err:
+            raise UsageError(f"--init-from {data.init_from.run}: its networks do not fit this "
+                             f"config ({str(err).splitlines()[0]})") from None
+        provenance = {"init_from_sha256": data.init_from.checkpoint_sha256}
     env = AntGoalEnv(config.batch_size, config.task,
                      seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
     collector = GoalRolloutCollector(env, learner, config, ctx.rank, ctx.device)
@@ -352,6 +353,7 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
         best = read_json(best_dir / "metrics.json")
 
     latest: dict[str, Any] = {}
+    model_step = {"step": 0}
 
     def validate(model: PPOLearner) -> dict[str, float]:
         figures = evaluate_actor(GoalActor(model), config, device=ctx.device)
@@ -364,15 +366,13 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
             export_policy(GoalActor(model), config, best_dir, metrics=dict(best))
         return figures
 
-    model_step = {"step": 0}
-
     def sample(step: int) -> dict[str, Tensor]:
         model_step["step"] = step + 1  # the step a validation after this batch's update sees
         return collector.sample(step)
 
     result = train_loop(learner, callable_batches(sample), config, run, ctx,
                         provenance=provenance,
-                        validate=validate if config.eval_goals else None, progress=progress,
+                        validate=validate if config.eval_goals else None,
                         state=collector, log_extras=collector.log_extras)
     if not ctx.is_main:
         return {}
@@ -390,9 +390,15 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
         metrics.update(**final, **{f"noisy_{k}": v for k, v in noisy.items() if k != "episodes"},
                        **{f"continuing_{k}": v for k, v in continuing.items()},
                        **{f"best_{k}": v for k, v in best.items()})
-    run.write_metrics(metrics)
     write_curves(run, config)
     return metrics
+
+
+def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool = False,
+                  data: AntGoalData | None = None, ctx: DistContext | None = None
+                  ) -> dict[str, Any]:
+    """`fit_antgoal` through `mocapkit.train.trainer.train` into run directory ``out``."""
+    return train(fit_antgoal, config, data or AntGoalData(), out, resume=resume, ctx=ctx)
 
 
 # -- learning curves ----------------------------------------------------------------------------

@@ -5,7 +5,8 @@ A policy directory (`export_policy`; the shipped one is `shipped_policy_path()`)
 ``policy.pt`` (the normaliser and Gaussian policy weights, weights-only loadable),
 ``config.json`` (the `train antgoal` config that built them), ``metrics.json`` (its
 evaluation) and, for the shipped one, ``command.txt`` (the commands that trained it).
-`load_antgoal_policy` also reads a `train antgoal` run directory (its ``checkpoints/final.pt``).
+`load_antgoal_policy` also reads a `train antgoal` run directory (its ``checkpoints/final.pt``);
+`load_antgoal` is what `mocapkit.runs.load_run` returns for an ``antgoal`` run.
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ import torch
 
 from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
 from mocapkit.errors import InputError, UsageError
-from mocapkit.fileio import read_json, write_json_atomic
+from mocapkit.fileio import read_json, sha256_file, write_json_atomic
 from mocapkit.rl.antgoal import AntGoalTrainConfig, GoalActor, build_learner
 from mocapkit.train.config import config_from_dict, config_to_dict
 from mocapkit.train.run_dir import RunDir, load_checkpoint
+from mocapkit.train.trainer import TrainedRun
 
 POLICY_FILE = "policy.pt"
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "assets" / "antgoal"
@@ -34,18 +36,22 @@ def shipped_policy_path() -> Path:
 
 
 @dataclass
-class GoalReachingPolicy:
-    """A frozen goal-reaching policy (CPU, eval mode, no gradients).
+class GoalReachingPolicy(TrainedRun):
+    """A frozen goal-reaching policy (``model``: its `GoalActor`, CPU, eval mode, no
+    gradients; ``checkpoint``: the file its weights came from, policy.pt or
+    checkpoints/final.pt, and ``checkpoint_sha256`` that file's sha256).
 
     ``act(observation (N, 27), goal_vector (N, 2))`` -> (N, 8) float32 actions in [-1, 1]:
     the AntMaze ``observation`` and the vector from the torso to the goal (m, world frame);
     the Gaussian's mean, or with ``deterministic=False`` a sample (``rng`` numpy Generator)
     clipped to [-1, 1]."""
 
-    actor: GoalActor
-    config: AntGoalTrainConfig
-    metrics: dict[str, Any]
-    path: Path
+    metrics: dict[str, Any]  # its metrics.json ({} when there is none)
+    path: Path  # the policy directory or run it was loaded from
+
+    @property
+    def actor(self) -> GoalActor:
+        return self.model
 
     @torch.no_grad()
     def act(self, observation: np.ndarray, goal_vector: np.ndarray, deterministic: bool = True,
@@ -124,19 +130,30 @@ def load_antgoal_policy(path: str | Path | None = None) -> GoalReachingPolicy:
             raise InputError(config_path, "missing: a policy directory needs its config.json")
         config = config_from_dict(read_json(config_path), AntGoalTrainConfig)
         actor = GoalActor(build_learner(config))
-        actor.load_state_dict(torch.load(path / POLICY_FILE, map_location="cpu",
-                                         weights_only=True))
+        weights = path / POLICY_FILE
+        actor.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
         metrics_path = path / "metrics.json"
         metrics = read_json(metrics_path) if metrics_path.exists() else {}
+        provenance: dict[str, str] = {}
     elif (path / "config.json").exists():
         run = RunDir(path)
         config = run.read_config(AntGoalTrainConfig)
         learner = build_learner(config)
-        learner.load_state_dict(load_checkpoint(run.finished_checkpoint())["model"])
+        weights = run.finished_checkpoint()
+        state = load_checkpoint(weights)
+        learner.load_state_dict(state["model"])
+        provenance = dict(state.get("provenance", {}))
         actor = GoalActor(learner)
         metrics = read_json(run.metrics_path) if run.metrics_path.exists() else {}
     else:
         raise InputError(path, f"neither a policy directory ({POLICY_FILE}) nor a train "
                                "antgoal run (config.json)")
     actor.eval().requires_grad_(False)
-    return GoalReachingPolicy(actor, config, metrics, path)
+    return GoalReachingPolicy(actor, config, provenance, weights, sha256_file(weights), metrics,
+                              path)
+
+
+def load_antgoal(run: str | Path, device: str | torch.device = "cpu") -> GoalReachingPolicy:
+    """The policy of a finished `train antgoal` run (`mocapkit.runs.load_run`'s loader; the
+    policy acts on the CPU whatever ``device``)."""
+    return load_antgoal_policy(run)
