@@ -26,7 +26,13 @@ from mocapkit.envs.antgoal import (
 from mocapkit.errors import UsageError
 from mocapkit.fileio import sha256_file
 from mocapkit.offline.envs import make_env
-from mocapkit.rl.antgoal import AntGoalData, AntGoalTrainConfig, goal_features, train_antgoal
+from mocapkit.rl.antgoal import (
+    AntGoalData,
+    AntGoalTrainConfig,
+    goal_features,
+    goal_features_numpy,
+    train_antgoal,
+)
 from mocapkit.rl.goal_policy import load_antgoal_policy, ship_policy, shipped_policy_path
 from mocapkit.rl.ppo import PPOConfig, RunningNorm, gae
 from mocapkit.runs import load_run
@@ -261,6 +267,26 @@ def test_goal_features_do_not_depend_on_the_world_yaw():
     assert not torch.allclose(features, other)
 
 
+def test_the_numpy_actor_computes_the_torch_actor_s_actions():
+    """`GoalReachingPolicy.act` runs `NumpyGoalActor` (numpy features, float32 MLP): the same
+    features as `goal_features` and the same actions as the torch `GoalActor`, also for a
+    torso with a vertical x axis (the heading fallback)."""
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(64, 27))
+    obs[:, 1:5] /= np.linalg.norm(obs[:, 1:5], axis=-1, keepdims=True)
+    obs[0, 1:5] = [math.cos(math.pi / 4), 0.0, -math.sin(math.pi / 4), 0.0]  # x axis up
+    goal = rng.normal(size=(64, 2)) * 4
+    torch_features = goal_features(torch.from_numpy(obs), torch.from_numpy(goal)).numpy()
+    np.testing.assert_allclose(goal_features_numpy(obs, goal), torch_features, atol=1e-12)
+    policy = load_antgoal_policy()
+    with torch.no_grad():
+        mean, std = policy.actor(torch.from_numpy(obs), torch.from_numpy(goal))
+    np.testing.assert_allclose(policy.act(obs, goal), mean.clamp(-1, 1).numpy(), atol=1e-5)
+    noisy = policy.act(obs, goal, deterministic=False, rng=np.random.default_rng(0))
+    expected = mean.numpy() + std.numpy() * np.random.default_rng(0).standard_normal((64, 8))
+    np.testing.assert_allclose(noisy, np.clip(expected, -1, 1), atol=1e-5)
+
+
 # -- training ---------------------------------------------------------------------------------
 def tiny_config(**overrides) -> AntGoalTrainConfig:
     ppo = PPOConfig(unroll=8, epochs=2, minibatches=2, hidden=16, layers=2)
@@ -324,6 +350,8 @@ def test_train_antgoal_cli_writes_a_loadable_run(tmp_path):
     assert metrics["env_samples"] == 64 and metrics["steps"] == 4
     assert (out / "curves.png").stat().st_size > 0
     assert "train antgoal --out" in (out / "commands.txt").read_text()
+    loaded = load_run(out)  # the antgoal kind: the frozen policy of checkpoints/final.pt
+    assert loaded.checkpoint_sha256 == sha256_file(out / "checkpoints" / "final.pt")
     for path in (out, out / "best"):
         policy = load_antgoal_policy(path)
         actions = policy.act(np.zeros((3, 27)), np.ones((3, 2)))

@@ -95,6 +95,28 @@ def goal_features(observation: Tensor, goal_vector: Tensor) -> Tensor:
     return torch.cat([z, tilt, joints, joint_velocity, linear_h, angular, goal_h, distance], -1)
 
 
+def goal_features_numpy(observation: np.ndarray, goal_vector: np.ndarray) -> np.ndarray:
+    """`goal_features` in numpy, float64 (N, 35) from (N, 27) and (N, 2): the same numbers
+    without torch's per-operation overhead (acting one ant at a time, as AntMaze data
+    collection does)."""
+    o = np.asarray(observation, dtype=np.float64)
+    goal_vector = np.asarray(goal_vector, dtype=np.float64)
+    w, x, y, q = o[:, 1], o[:, 2], o[:, 3], o[:, 4]
+    r0 = np.stack([1 - 2 * (y * y + q * q), 2 * (x * y - w * q), 2 * (x * q + w * y)], -1)
+    r1 = np.stack([2 * (x * y + w * q), 1 - 2 * (x * x + q * q), 2 * (y * q - w * x)], -1)
+    r2 = np.stack([2 * (x * q - w * y), 2 * (y * q + w * x), 1 - 2 * (x * x + y * y)], -1)
+    heading = np.stack([r0[:, 0], r1[:, 0]], -1)
+    norm = np.linalg.norm(heading, axis=-1, keepdims=True)
+    heading = np.where(norm > 1e-6, heading / np.maximum(norm, 1e-6), np.array([1.0, 0.0]))
+    c, s = heading[:, 0:1], heading[:, 1:2]
+    linear, g = o[:, 13:16], goal_vector
+    return np.concatenate([
+        o[:, 0:1], c * r0 + s * r1, c * r1 - s * r0, r2, o[:, 5:13], o[:, 19:27],
+        c * linear[:, 0:1] + s * linear[:, 1:2], c * linear[:, 1:2] - s * linear[:, 0:1],
+        linear[:, 2:3], o[:, 16:19], c * g[:, 0:1] + s * g[:, 1:2], c * g[:, 1:2] - s * g[:, 0:1],
+        np.linalg.norm(g, axis=-1, keepdims=True)], -1)
+
+
 class GoalActor(nn.Module):
     """The deployable policy: (observation (N, 27), goal vector (N, 2)) -> (mean (N, 8),
     std (8,)) through `goal_features`, the running normaliser and the Gaussian policy."""
@@ -317,7 +339,8 @@ def evaluate_actor(actor: GoalActor, config: AntGoalTrainConfig, action_noise: f
 class AntGoalData:
     """What `fit_antgoal` starts from: the finished run whose networks (policy, value and
     normaliser: its checkpoints/final.pt) warm-start this one (``--init-from``; None: fresh
-    networks; that checkpoint's sha256 is the new run's provenance) and the command to append to RUN/commands.txt."""
+    networks; that checkpoint's sha256 is the new run's provenance) and the command to
+    append to RUN/commands.txt."""
 
     init_from: TrainedRun | None = None
     command: str | None = None

@@ -21,7 +21,12 @@ import torch
 from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
 from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import read_json, sha256_file, write_json_atomic
-from mocapkit.rl.antgoal import AntGoalTrainConfig, GoalActor, build_learner
+from mocapkit.rl.antgoal import (
+    AntGoalTrainConfig,
+    GoalActor,
+    build_learner,
+    goal_features_numpy,
+)
 from mocapkit.train.config import config_from_dict, config_to_dict
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.trainer import TrainedRun
@@ -33,6 +38,35 @@ SHIPPED_DIR = Path(__file__).resolve().parents[1] / "assets" / "antgoal"
 def shipped_policy_path() -> Path:
     """The packaged policy directory (``mocapkit/assets/antgoal``)."""
     return SHIPPED_DIR
+
+
+class NumpyGoalActor:
+    """A `GoalActor`'s forward pass in numpy (features float64, MLP float32 as in torch):
+    ``(observation (N, 27), goal_vector (N, 2)) -> (mean (N, 8) float32, std (8,))``. Equal to
+    the torch module's to float32 rounding, and ~10x faster for one ant at a time."""
+
+    def __init__(self, actor: GoalActor):
+        norm = actor.normalizer
+        self.mean = norm.mean.detach().cpu().numpy()
+        self.scale = 1.0 / np.sqrt(norm.var.detach().cpu().numpy() + 1e-8)
+        self.clip = norm.clip
+        linears = [m for m in actor.policy.mean if isinstance(m, torch.nn.Linear)]
+        self.layers = [(m.weight.detach().cpu().numpy().T.copy(),
+                        m.bias.detach().cpu().numpy().copy()) for m in linears]
+        if any(not isinstance(m, (torch.nn.Linear, torch.nn.ELU)) for m in actor.policy.mean):
+            raise UsageError("the goal-reaching policy's MLP must be Linear and ELU layers")
+        self.std = actor.policy.log_std.detach().cpu().exp().numpy()
+
+    def __call__(self, observation: np.ndarray, goal_vector: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        features = goal_features_numpy(observation, goal_vector)
+        h = np.clip((features - self.mean) * self.scale, -self.clip, self.clip).astype(
+            np.float32)
+        for index, (weight, bias) in enumerate(self.layers):
+            h = h @ weight + bias
+            if index < len(self.layers) - 1:
+                h = np.where(h > 0, h, np.expm1(np.minimum(h, 0)))  # ELU
+        return h, self.std
 
 
 @dataclass
@@ -53,7 +87,9 @@ class GoalReachingPolicy(TrainedRun):
     def actor(self) -> GoalActor:
         return self.model
 
-    @torch.no_grad()
+    def __post_init__(self) -> None:
+        self._numpy = NumpyGoalActor(self.model)
+
     def act(self, observation: np.ndarray, goal_vector: np.ndarray, deterministic: bool = True,
             rng: np.random.Generator | None = None) -> np.ndarray:
         observation = np.asarray(observation, dtype=np.float64)
@@ -64,11 +100,10 @@ class GoalReachingPolicy(TrainedRun):
         if goal_vector.shape != (len(observation), 2):
             raise UsageError(f"goal_vector must be ({len(observation)}, 2), got "
                              f"{goal_vector.shape}")
-        mean, std = self.actor(torch.from_numpy(observation), torch.from_numpy(goal_vector))
-        actions = mean.numpy()
+        actions, std = self._numpy(observation, goal_vector)
         if not deterministic:
             rng = rng if rng is not None else np.random.default_rng()
-            actions = actions + std.numpy() * rng.standard_normal(actions.shape)
+            actions = actions + std * rng.standard_normal(actions.shape)
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
     @property
