@@ -87,7 +87,7 @@ def training_sps(num_envs: int, iterations: int) -> dict[str, float]:
                                  checkpoint_every=(iterations + 1) * per,
                                  eval_every=(iterations + 1) * per)
     with tempfile.TemporaryDirectory() as workdir:
-        train_antgoal(config, Path(workdir) / "run", progress=False)
+        train_antgoal(config, Path(workdir) / "run")
         with open(Path(workdir) / "run" / "log.csv", newline="") as handle:
             rows = list(csv.DictReader(handle))[1:]
     mean = {k: float(np.mean([float(r[k]) for r in rows]))

@@ -76,6 +76,9 @@ def test_package_data_is_installed():
 
     subsets = resources.files("mocapkit").joinpath("assets/subsets")
     assert len(subsets.joinpath("cmu_locomotion_small.txt").read_text().split()) == 212
+    policy = resources.files("mocapkit").joinpath("assets/antgoal")  # the shipped ant
+    assert {"policy.pt", "config.json", "metrics.json", "command.txt"} <= {
+        entry.name for entry in policy.iterdir()}
 
 
 def test_every_package_is_installed():
