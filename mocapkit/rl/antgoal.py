@@ -1,5 +1,7 @@
 """The goal-reaching ant trainer (`train antgoal`): PPO (`ppo`) on the batched open-arena
-AntMaze ant (`mocapkit.envs.antgoal.AntGoalEnv`), through the shared training loop.
+AntMaze ant (`mocapkit.envs.antgoal.AntGoalEnv`), through the shared training loop;
+`fit_antgoal` is the trainer (``fit(config, data, run, ctx)``, run by
+`mocapkit.train.trainer.train`; `train_antgoal` does that).
 
 What the networks see (`goal_features`, 35 values from the 27-d AntMaze observation and the
 2-d goal vector, computed inside the policy so that it still reads exactly those 29 numbers):
