@@ -8,6 +8,7 @@ import typer
 
 from mocapkit import __version__
 from mocapkit.cli import (
+    antgoal,
     convert,
     d4rl,
     datasets,
@@ -61,6 +62,7 @@ app.command("doctor")(doctor.doctor)
 app.add_typer(d4rl.app, name="d4rl")
 app.add_typer(train.app, name="train")
 train.app.command("lowlevel")(lowlevel.train_lowlevel)
+train.app.command("antgoal")(antgoal.train_antgoal)
 train.app.command("bc")(d4rl.train_bc)
 train.app.command("highlevel")(highlevel.train_highlevel)
 app.command("rollout")(highlevel.rollout)
