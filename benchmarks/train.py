@@ -14,6 +14,12 @@ Ratios in the same run: ``vae_fk_cost_ratio`` = conv-only rate / full rate (how 
 slows a step), ``fetch_over_train_ratio`` = fetch rate / VAE training rate (> 1: data loading is
 not the bottleneck).
 
+Then where a VAE step's time goes (`throughput.vae_step_parts`), ms per part at batch 128 x 256
+frames, for the paper's loss and for `--preset cpu`'s (the FK terms on every 4th frame plus the
+annealed feature MSE), in the same run: data (a `MotionWindows` batch), encoder/decoder forward,
+FK forward (both poses), loss forward, backward through the loss and FK, backward through the
+encoder/decoder, Adam; and each setting's windows/s (``speedup``: cpu over paper).
+
     python benchmarks/train.py [--threads N] [--json]
 """
 
@@ -27,7 +33,7 @@ from pathlib import Path
 
 import torch
 
-from mocapkit.train.throughput import measure
+from mocapkit.train.throughput import VAE_PARTS, measure, vae_step_parts
 
 
 def window_fetch_rate(batch_size: int = 128, window: int = 256, batches: int = 10) -> float:
@@ -52,11 +58,27 @@ def window_fetch_rate(batch_size: int = 128, window: int = 256, batches: int = 1
         return batch_size * batches / (time.perf_counter() - start)
 
 
+def step_parts(device: str, fetch_windows_per_s: float | None, batch_size: int = 128,
+               window: int = 256) -> dict:
+    """{"paper": parts, "cpu": parts, "speedup": cpu / paper windows/s} at batch x window."""
+    from mocapkit.train.config import vae_preset
+
+    out = {}
+    for name in ("paper", "cpu"):
+        parts = vae_step_parts(torch.device(device), vae_preset(name).model, batch_size, window)
+        if fetch_windows_per_s:
+            parts = {"data_ms": 1000 * batch_size / fetch_windows_per_s, **parts}
+        out[name] = parts
+    out["speedup"] = out["cpu"]["windows_per_s"] / out["paper"]["windows_per_s"]
+    return out
+
+
 def run(threads: int | None) -> dict:
     if threads:
         torch.set_num_threads(threads)
     cpu = measure("cpu")
     cpu["window_fetch_windows_per_s"] = window_fetch_rate()
+    cpu["vae_step_parts"] = step_parts("cpu", cpu["window_fetch_windows_per_s"])
     cpu["vae_fk_cost_ratio"] = cpu["vae_conv_only_windows_per_s"] / cpu["vae_windows_per_s"]
     cpu["fetch_over_train_ratio"] = cpu["window_fetch_windows_per_s"] / cpu["vae_windows_per_s"]
     figures = {"device": "cpu", **cpu, "cuda": None}
@@ -64,8 +86,18 @@ def run(threads: int | None) -> dict:
         cuda = measure("cuda")
         cuda["vae_fk_cost_ratio"] = cuda["vae_conv_only_windows_per_s"] / cuda[
             "vae_windows_per_s"]
+        cuda["vae_step_parts"] = step_parts("cuda", None)
         figures["cuda"] = {"device_name": torch.cuda.get_device_name(0), **cuda}
     return figures
+
+
+def print_parts(label: str, parts: dict) -> None:
+    print(f"\nVAE step parts on {label}, batch 128 x 256 frames (ms per step)")
+    print(f"{'part':32s} {'paper loss':>12s} {'cpu preset':>12s}")
+    for name in ("data_ms", *VAE_PARTS, "step_ms", "windows_per_s"):
+        if name in parts["paper"]:
+            print(f"{name:32s} {parts['paper'][name]:12.1f} {parts['cpu'][name]:12.1f}")
+    print(f"{'speedup (cpu / paper)':32s} {'':12s} {parts['speedup']:12.2f}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -88,6 +120,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{name:32s} {cells[0]:>12s} {cells[1]:>12s}")
     if cuda:
         print(f"cuda device: {cuda['device_name']}")
+    print_parts(f"cpu ({figures['torch_threads']} threads)", figures["vae_step_parts"])
+    if cuda:
+        print_parts(cuda["device_name"], cuda["vae_step_parts"])
 
 
 if __name__ == "__main__":

@@ -107,6 +107,25 @@ def vae(
                                    "encoder / decoder (paper: 4)."),
     kl_weight: float = typer.Option(None, "--kl-weight", min=0.0, help="KL weight beta "
                                     "(paper: 0.2)."),
+    preset: str = typer.Option(None, "--preset", help="Defaults to start from: paper (App. "
+                               "C.1, the default) or cpu (a few-minute CPU budget; see README); "
+                               "flags given override them."),
+    lr_schedule: str = typer.Option(None, "--lr-schedule", help="After the warm-up: constant "
+                                    "or cosine (down to --lr-final-fraction x --lr)."),
+    lr_final_fraction: float = typer.Option(None, "--lr-final-fraction", min=0.0, max=1.0,
+                                            help="cosine: the last step's lr over --lr."),
+    loss_frame_stride: int = typer.Option(None, "--loss-frame-stride", min=1, help="FK loss on "
+                                          "every k-th window frame, random phase (paper: 1)."),
+    feature_loss_weight: float = typer.Option(None, "--feature-loss-weight", min=0.0,
+                                              help="Auxiliary normalized-feature MSE weight at "
+                                              "step 0 (paper: 0)."),
+    feature_loss_steps: int = typer.Option(None, "--feature-loss-steps", min=0, help="Steps "
+                                           "over which it is annealed linearly to 0."),
+    heading_loss_weight: float = typer.Option(None, "--heading-loss-weight", min=0.0,
+                                              help="Auxiliary integrated-heading error weight "
+                                              "(per rad; paper: 0)."),
+    heading_loss_steps: int = typer.Option(None, "--heading-loss-steps", min=0, help="Steps "
+                                           "over which it is annealed to 0 (0: constant)."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
     keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
@@ -114,25 +133,38 @@ def vae(
     """Train the convolutional motion VAE (forward-kinematics loss) on a V2020 dataset.
 
     Trains on the frames outside --val-clips; metrics.json gets train_mpjpe_cm, val_mpjpe_cm,
-    val_root_orientation_error_deg and val_joint_angle_error_deg (whole clips encoded and
-    decoded at once). Defaults are the paper's (App. C.1: window 256, batch 128, Adam 3e-4,
-    100k steps).
+    val_root_orientation_error_deg (whole clips), val_window_root_orientation_error_deg (per
+    256-frame window) and val_joint_angle_error_deg (whole clips encoded and decoded at once).
+    --preset paper (the default) is the paper's App. C.1 (window 256, batch 128, Adam 3e-4,
+    100k steps); --preset cpu fits a few minutes of motion on a CPU in minutes.
 
-    Example: mocapkit train vae --data data/v2020 --out runs/vae --steps 2000 --batch-size 16
+    Example: mocapkit train vae --data data/v2020 --out runs/vae --preset cpu
     """
     from mocapkit.pipelines.representation import train_vae_stage
-    from mocapkit.train.config import VAETrainConfig, replace_config
+    from mocapkit.train.config import VAETrainConfig, replace_config, vae_preset
     from mocapkit.train.run_dir import RunDir
 
     run, resumed = resolve_run(out, resume)
-    base = RunDir(run).read_config(VAETrainConfig) if resumed else VAETrainConfig()
+    if resumed:
+        base = RunDir(run).read_config(VAETrainConfig)
+        if preset is not None and preset != base.preset:
+            raise UsageError(f"--preset {preset}: {run} was started from --preset "
+                             f"{base.preset} (--resume keeps the run's settings)")
+    else:
+        base = vae_preset(preset or "paper")
     config = replace_config(
         base, steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
-        val_clips=val_clips, window=window, warmup_steps=warmup_steps,
-        checkpoint_every=checkpoint_every, eval_every=eval_every, log_every=log_every,
-        num_workers=workers, keep_checkpoints=keep_checkpoints, threads=threads,
+        val_clips=val_clips, window=window, warmup_steps=warmup_steps, lr_schedule=lr_schedule,
+        lr_final_fraction=lr_final_fraction, checkpoint_every=checkpoint_every,
+        eval_every=eval_every, log_every=log_every, num_workers=workers,
+        keep_checkpoints=keep_checkpoints, threads=threads,
         **{"model.latent_dim": latent_dim, "model.kl_weight": kl_weight,
-                                "model.channels": channels, "model.num_res_blocks": res_blocks})
+           "model.channels": channels, "model.num_res_blocks": res_blocks,
+           "model.loss_frame_stride": loss_frame_stride,
+           "model.feature_loss_weight": feature_loss_weight,
+           "model.feature_loss_steps": feature_loss_steps,
+           "model.heading_loss_weight": heading_loss_weight,
+           "model.heading_loss_steps": heading_loss_steps})
     run_trainer(lambda ctx: train_vae_stage(data, run, config, resume=resumed, ctx=ctx), run,
                 config.device)
 

@@ -323,7 +323,8 @@ def test_metrics_remove_root_pose_and_measure_joint_errors(vae, clip_features):
 
 def test_reconstruction_metrics_on_whole_clips(vae, clip_features):
     metrics = reconstruction_metrics(vae, [clip_features[0][0], clip_features[0][1, :30]])
-    assert set(metrics) == {"mpjpe_cm", "root_orientation_error_deg", "joint_angle_error_deg"}
+    assert set(metrics) == {"mpjpe_cm", "root_orientation_error_deg", "joint_angle_error_deg",
+                            "window_root_orientation_error_deg"}
     assert all(np.isfinite(v) and v > 0 for v in metrics.values())  # untrained: not perfect
 
 

@@ -22,6 +22,20 @@ is added once, at the root (not at every joint, the public code's defect). Total
 ``recon + kl_weight * KL`` with KL(q(z|x) || N(0, I)) averaged over latent dims and valid
 frames (a per-dim mean keeps beta = 0.2 on the reconstruction's scale; a sum over 32 dims
 would be 32x stronger). Padded frames are zeroed at the input and excluded from every mean.
+
+Settings beyond the paper (all off by default; `train vae --preset cpu` turns them on):
+
+  loss_frame_stride    the FK terms on every k-th frame of a window (a random phase per window
+                       and step), an unbiased estimate of the per-frame mean at 1/k of the FK cost
+  feature_loss_weight  + w(step) * mean squared error of the normalized features (all 66),
+  feature_loss_steps   w annealed linearly from feature_loss_weight to 0 over that many steps:
+                       gradients on every dimension while the exp() rewards are still flat
+  heading_loss_weight  + w(step) * mean |integrated heading error| (rad) over the window frames,
+  heading_loss_steps   annealed the same way (0 steps: constant): yaw-rate bias accumulates
+
+Each annealed weight is ``weight * max(0, 1 - step / steps)`` (`annealed_weight`); the trainer
+tells the model its step (`MotionVAE.set_training_step`), so once both are 0 the objective is
+the paper's.
 """
 
 from __future__ import annotations
@@ -35,7 +49,7 @@ from torch import Tensor, nn
 from mocapkit.checks import Rule, above, at_least, check_fields
 from mocapkit.kinematics.motion_arrays import VAE_FEATURES_SPEC
 from mocapkit.kinematics.torch_fk import V2020ForwardKinematics, quat_angle, quat_conj, quat_rotate
-from mocapkit.kinematics.vae_features import NUM_VAE_FEATURES, integrate_root
+from mocapkit.kinematics.vae_features import FEATURE_SLICES, NUM_VAE_FEATURES, integrate_root
 from mocapkit.models.losses import gaussian_kl, masked_mean
 
 RECON_OPTIMUM = -0.95
@@ -55,13 +69,30 @@ class VAEConfig:
     kernel_size: int = 3
     kl_weight: float = 0.2
     dt: float = 0.03  # s per frame, for integrating velocities
+    loss_frame_stride: int = 1  # FK terms on every k-th window frame (1: all, the paper)
+    feature_loss_weight: float = 0.0  # auxiliary normalized-feature MSE, weight at step 0
+    feature_loss_steps: int = 0  # its linear anneal to 0 (0: constant)
+    heading_loss_weight: float = 0.0  # auxiliary |integrated heading error| (rad), at step 0
+    heading_loss_steps: int = 0  # its linear anneal to 0 (0: constant)
 
     def __post_init__(self) -> None:
         check_fields(self, num_features=at_least(1), channels=at_least(1),
                      latent_dim=at_least(1), num_res_blocks=at_least(0),
                      kernel_size=Rule(lambda k: isinstance(k, int) and k >= 1 and k % 2 == 1,
                                       "an odd number >= 1"),
-                     kl_weight=at_least(0.0), dt=above(0.0))
+                     kl_weight=at_least(0.0), dt=above(0.0),
+                     loss_frame_stride=Rule(lambda k: isinstance(k, int) and k >= 1,
+                                            "an integer >= 1"),
+                     feature_loss_weight=at_least(0.0), feature_loss_steps=at_least(0),
+                     heading_loss_weight=at_least(0.0), heading_loss_steps=at_least(0))
+
+
+def annealed_weight(weight: float, steps: int, step: int) -> float:
+    """``weight`` decayed linearly to 0 at ``step == steps`` (and 0 after); ``weight`` at every
+    step when ``steps`` is 0."""
+    if steps <= 0:
+        return weight
+    return weight * max(0.0, 1.0 - step / steps)
 
 
 class ResidualBlock(nn.Module):
@@ -114,6 +145,20 @@ class MotionVAE(nn.Module):
                              persistent=False)
         self.register_buffer("appendage_rows", torch.tensor(
             [tracked.index(b) for b in self.fk.appendage_bodies.tolist()]), persistent=False)
+        self.training_step = 0  # what the annealed loss weights are evaluated at
+
+    def set_training_step(self, step: int) -> None:
+        """The optimizer step the next `loss` call belongs to (0-based; the training loop calls
+        this before every step), for the annealed auxiliary weights."""
+        self.training_step = int(step)
+
+    def loss_weights(self) -> dict[str, float]:
+        """The auxiliary terms' weights at the current training step."""
+        c = self.config
+        return {"feature_mse": annealed_weight(c.feature_loss_weight, c.feature_loss_steps,
+                                               self.training_step),
+                "heading_error": annealed_weight(c.heading_loss_weight, c.heading_loss_steps,
+                                                 self.training_step)}
 
     # -- the model ------------------------------------------------------------------------------
     def encode(self, features: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -143,13 +188,18 @@ class MotionVAE(nn.Module):
     def normalize(self, features: Tensor) -> Tensor:
         return (features - self.feature_mean) / self.feature_std
 
-    def pose(self, features: Tensor, mask: Tensor | None = None) -> dict[str, Tensor]:
+    def pose(self, features: Tensor, mask: Tensor | None = None, frames: Tensor | None = None
+             ) -> dict[str, Tensor]:
         """Poses of (B, T, 66) *normalized* features, integrated from XY 0 / yaw 0:
         ``root_pos`` (B,T,3), ``root_quat`` (B,T,4), ``joints`` (B,T,56), ``body_pos``
         (B,T,31,3) and ``body_quat`` (B,T,31,4) of the tracked bodies (world), and
-        ``appendages`` (B,T,5,3) in the root frame."""
+        ``appendages`` (B,T,5,3) in the root frame. ``frames`` (B, K) int64: only those
+        frames of each window (T becomes K; the integration still runs over all T)."""
         root_pos, root_quat, joints = integrate_root(self.denormalize(features), self.config.dt,
                                                      mask=mask)
+        if frames is not None:
+            root_pos, root_quat, joints = (select_frames(x, frames)
+                                           for x in (root_pos, root_quat, joints))
         positions, quats = self.fk(root_pos, root_quat, joints, self.pose_bodies)
         body_pos, body_quat = positions[..., 1:, :], quats[..., 1:, :]
         root_quat = quats[..., 0, :]
@@ -177,23 +227,74 @@ class MotionVAE(nn.Module):
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Training loss of a batch ``{"vae_features": (B, T, 66) normalized, "mask": (B, T)
         bool (optional, True = valid)}`` (`MotionWindows` items): ``loss`` (to minimise) and its
-        terms, scalars averaged over valid frames (``kl`` per latent dim)."""
+        terms, scalars averaged over valid frames (``kl`` per latent dim; ``feature_mse`` and
+        ``heading_error`` when their weights are set)."""
         features, mask = batch[VAE_FEATURES_KEY], batch.get("mask")
         out = self(features, mask)
+        frames = self.loss_frames(features.shape[0], features.shape[1], features.device)
+        reference, pose = self.loss_poses(features, out["reconstruction"], mask, frames)
+        return self.loss_terms(features, mask, out, reference, pose, frames)
+
+    def loss_frames(self, batch: int, frames: int, device: torch.device | None = None
+                    ) -> Tensor | None:
+        """(batch, K) frame indices the FK terms are evaluated on: every
+        ``loss_frame_stride``-th frame from a random phase per window (K = frames // stride),
+        or None (every frame) when the stride is 1."""
+        stride = min(self.config.loss_frame_stride, frames)
+        if stride == 1:
+            return None
+        phase = torch.randint(stride, (batch, 1), device=device)
+        return phase + stride * torch.arange(frames // stride, device=device)
+
+    def loss_poses(self, features: Tensor, reconstruction: Tensor, mask: Tensor | None,
+                   frames: Tensor | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """The reference (no gradient) and reconstructed `pose` dicts on ``frames``."""
         with torch.no_grad():
-            reference = self.pose(features, mask)
-        terms = self.reconstruction_terms(reference, self.pose(out["reconstruction"], mask))
-        kl = gaussian_kl(out["mean"], out["std"]).mean(-1)
-        result = {name: masked_mean(value, mask) for name, value in terms.items()}
-        result["kl"] = masked_mean(kl, mask)
+            reference = self.pose(features, mask, frames)
+        return reference, self.pose(reconstruction, mask, frames)
+
+    def loss_terms(self, features: Tensor, mask: Tensor | None, out: dict[str, Tensor],
+                   reference: dict[str, Tensor], pose: dict[str, Tensor],
+                   frames: Tensor | None) -> dict[str, Tensor]:
+        """The scalar loss terms (see `loss`) from the forward pass ``out`` and the poses."""
+        frame_mask = mask if mask is None or frames is None else select_frames(mask, frames)
+        terms = self.reconstruction_terms(reference, pose)
+        result = {name: masked_mean(value, frame_mask) for name, value in terms.items()}
+        result["kl"] = masked_mean(gaussian_kl(out["mean"], out["std"]).mean(-1), mask)
         result["loss"] = result["recon"] + self.config.kl_weight * result["kl"]
+        weights = self.loss_weights()
+        if self.config.feature_loss_weight > 0:
+            result["feature_mse"] = masked_mean(
+                (out["reconstruction"] - features).square().mean(-1), mask)
+        if self.config.heading_loss_weight > 0:
+            result["heading_error"] = masked_mean(self.heading_error(
+                features, out["reconstruction"], mask), mask)
+        for name, weight in weights.items():
+            if name in result and weight > 0:
+                result["loss"] = result["loss"] + weight * result[name]
         return result
+
+    def heading_error(self, features: Tensor, reconstruction: Tensor,
+                      mask: Tensor | None = None) -> Tensor:
+        """(B, T) rad: |integrated yaw of ``reconstruction`` - that of ``features``| (both
+        (B, T, 66) normalized, integrated from the window start as in `pose`)."""
+        rate = FEATURE_SLICES["yaw_rate"].start
+        error = (reconstruction[..., rate] - features[..., rate]) * self.feature_std[rate]
+        if mask is not None:
+            error = error * mask
+        return (torch.cumsum(error, dim=-1) - error).abs() * self.config.dt
 
     @torch.no_grad()
     def reconstruct(self, features: Tensor, mask: Tensor | None = None) -> Tensor:
         """Encode to the posterior mean and decode: (B, T, 66) normalized -> normalized."""
         mean, _ = self.encode(features, mask)
         return self.decode(torch.tanh(mean))
+
+
+def select_frames(values: Tensor, frames: Tensor) -> Tensor:
+    """(B, T, ...) -> (B, K, ...): the frames ``frames`` (B, K) int64 of each window."""
+    index = frames.reshape(frames.shape + (1,) * (values.dim() - 2))
+    return torch.take_along_dim(values, index, dim=1)
 
 
 def bounded_quat_dist_squared(a: Tensor, b: Tensor) -> Tensor:
@@ -250,26 +351,56 @@ def joint_angle_error_deg(reference: dict[str, Tensor], pose: dict[str, Tensor])
     return torch.rad2deg((pose["joints"] - reference["joints"]).abs().mean(-1))
 
 
+HEADING_WINDOW = 256
+"""Frames per window of the windowed root-orientation error (the paper's training window)."""
+
+
+def windowed_root_orientation_error_deg(reference: Tensor, reconstruction: Tensor, dt: float,
+                                        window: int = HEADING_WINDOW) -> Tensor:
+    """(T,) degrees: root orientation error of (T, 66) *un-normalized* features with both
+    integrated afresh from the same start (XY 0, yaw 0) at frames 0, window, 2 window, ...:
+    the heading drift a window accumulates, not the whole clip's (the last window may be
+    shorter)."""
+    frames = reference.shape[0]
+    pad = (-frames) % window
+
+    def windows(features: Tensor) -> Tensor:
+        padded = torch.cat((features, features[-1:].expand(pad, -1))) if pad else features
+        return padded.reshape(-1, window, features.shape[-1])
+
+    mask = (torch.arange(frames + pad, device=reference.device) < frames).reshape(-1, window)
+    _, reference_quat, _ = integrate_root(windows(reference), dt, mask=mask)
+    _, quat, _ = integrate_root(windows(reconstruction), dt, mask=mask)
+    return torch.rad2deg(quat_angle(reference_quat, quat)).reshape(-1)[:frames]
+
+
 @torch.no_grad()
-def reconstruction_metrics(vae: MotionVAE, clips) -> dict[str, float]:
+def reconstruction_metrics(vae: MotionVAE, clips, heading_window: int = HEADING_WINDOW
+                           ) -> dict[str, float]:
     """Whole clips encoded and decoded at once (posterior mean), metrics averaged over all
     frames of all clips: ``mpjpe_cm``, ``root_orientation_error_deg``,
-    ``joint_angle_error_deg``. ``clips``: iterable of (T, 66) normalized feature tensors.
-    The reconstruction is integrated from the clip's true start, so root orientation errors
-    include heading drift accumulated over the clip."""
+    ``window_root_orientation_error_deg`` and ``joint_angle_error_deg``. ``clips``: iterable
+    of (T, 66) normalized feature tensors. ``root_orientation_error_deg`` integrates the
+    reconstruction from the clip's true start, so it includes the heading drift accumulated
+    over the whole clip; the windowed figure restarts both integrations every
+    ``heading_window`` frames (`windowed_root_orientation_error_deg`)."""
     was_training = vae.training
     vae.eval()
     metrics = {"mpjpe_cm": mpjpe_root_frame_cm,
                "root_orientation_error_deg": root_orientation_error_deg,
                "joint_angle_error_deg": joint_angle_error_deg}
-    sums = dict.fromkeys(metrics, 0.0)
+    sums = dict.fromkeys([*metrics, "window_root_orientation_error_deg"], 0.0)
     frames = 0
     for clip in clips:
         features = torch.as_tensor(clip, dtype=vae.feature_mean.dtype,
                                    device=vae.feature_mean.device)[None]
-        reference, pose = vae.pose(features), vae.pose(vae.reconstruct(features))
+        reconstruction = vae.reconstruct(features)
+        reference, pose = vae.pose(features), vae.pose(reconstruction)
         for name, metric in metrics.items():
             sums[name] += metric(reference, pose).sum().item()
+        sums["window_root_orientation_error_deg"] += windowed_root_orientation_error_deg(
+            vae.denormalize(features[0]), vae.denormalize(reconstruction[0]), vae.config.dt,
+            heading_window).sum().item()
         frames += features.shape[1]
     vae.train(was_training)
     return {name: (value / frames if frames else math.nan) for name, value in sums.items()}

@@ -14,7 +14,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-from mocapkit.checks import above, at_least, check_fields, one_of, optional
+from mocapkit.checks import above, at_least, between, check_fields, one_of, optional
 from mocapkit.errors import UsageError
 from mocapkit.models.prior import PriorConfig
 from mocapkit.models.vae import VAEConfig
@@ -22,6 +22,10 @@ from mocapkit.models.vae import VAEConfig
 NORMALIZATIONS = ("train-split", "dataset")
 """Where input statistics come from: the training split only (validation frames unseen), or the
 whole dataset's manifest (runs made before the split statistics)."""
+
+LR_SCHEDULES = ("constant", "cosine")
+"""The learning rate after the warm-up (`loop.learning_rate`): constant, or a cosine decay to
+``lr_final_fraction * lr`` at the last step."""
 
 
 @dataclass
@@ -32,6 +36,8 @@ class TrainConfig:
     batch_size: int = 32
     lr: float = 3e-4  # Adam
     warmup_steps: int = 100  # linear learning-rate warm-up from lr / warmup_steps
+    lr_schedule: str = "constant"  # after the warm-up: constant | cosine (to the final lr)
+    lr_final_fraction: float = 0.1  # cosine: the last step's lr over lr
     grad_clip: float | None = None  # max global gradient norm (None: no clipping)
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
@@ -52,7 +58,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),
-                     warmup_steps=at_least(0), grad_clip=optional(above(0.0)),
+                     warmup_steps=at_least(0), lr_schedule=one_of(*LR_SCHEDULES),
+                     lr_final_fraction=between(0.0, 1.0), grad_clip=optional(above(0.0)),
                      device=one_of("auto", "cpu", "cuda"), checkpoint_every=at_least(1),
                      keep_checkpoints=at_least(0), log_every=at_least(1),
                      eval_every=at_least(0), num_workers=at_least(0), threads=at_least(0))
@@ -65,13 +72,15 @@ class TrainConfig:
 
 @dataclass
 class VAETrainConfig(TrainConfig):
-    """`train vae` (App. C.1): windows 256, batch 128, Adam 3e-4, 100-step warm-up, 100k steps."""
+    """`train vae` (App. C.1): windows 256, batch 128, Adam 3e-4, 100-step warm-up, 100k steps.
+    ``preset`` names the defaults a run started from (`vae_preset`; flags override them)."""
 
     steps: int = 100_000
     batch_size: int = 128
     window: int = 256  # frames per training window (the caller builds its windows with it)
     normalization: str = "train-split"  # feature statistics of: train-split | dataset
     data: str | None = None  # the motion dataset trained on (absolute path; `--resume` reads it)
+    preset: str = "paper"  # the defaults started from: paper | cpu (`VAE_PRESETS`)
     model: VAEConfig = field(default_factory=VAEConfig)
 
     kind: typing.ClassVar[str] = "vae"
@@ -80,7 +89,32 @@ class VAETrainConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_fields(self, window=at_least(1), normalization=one_of(*NORMALIZATIONS))
+        check_fields(self, window=at_least(1), normalization=one_of(*NORMALIZATIONS),
+                     preset=one_of(*VAE_PRESETS))
+
+
+VAE_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {
+        "steps": 3000, "batch_size": 32, "window": 128, "lr": 1e-3, "warmup_steps": 100,
+        "lr_schedule": "cosine", "lr_final_fraction": 0.05,
+        "model.loss_frame_stride": 4, "model.feature_loss_weight": 1.0,
+        "model.feature_loss_steps": 1500,
+    },
+}
+"""`train vae --preset NAME`: the settings that differ from `VAETrainConfig`'s defaults (the
+paper's). ``cpu``: what trains a useful VAE on a few minutes of motion within ~12 minutes on two
+CPU cores (see the README: shorter windows and batches, a higher learning rate decayed by a
+cosine, the FK terms on every 4th frame, and a feature-space MSE annealed away by mid-run)."""
+
+
+def vae_preset(name: str, **overrides: Any) -> VAETrainConfig:
+    """The `VAETrainConfig` of preset ``name`` (`VAE_PRESETS`), then ``overrides`` (None values
+    ignored, nested as ``"model.kl_weight"``: `replace_config`)."""
+    if name not in VAE_PRESETS:
+        raise UsageError(f"--preset {name!r}: must be one of {', '.join(VAE_PRESETS)}")
+    return replace_config(replace_config(VAETrainConfig(preset=name), **VAE_PRESETS[name]),
+                          **overrides)
 
 
 @dataclass

@@ -1,8 +1,9 @@
 """The one training loop every trainer uses (VAE, prior, BC, V-MPO's learner).
 
 A model exposes ``loss(batch) -> dict[str, Tensor]`` with a scalar ``"loss"`` to minimize (other
-entries are logged), and optionally ``optimizer_groups()`` -> Adam parameter groups, each with an
-optional ``lr_scale`` (its learning rate over the schedule's). `train_loop` reads top to bottom:
+entries are logged), optionally ``optimizer_groups()`` -> Adam parameter groups, each with an
+optional ``lr_scale`` (its learning rate over the schedule's), and optionally
+``set_training_step(step)``, called before each step's loss (for annealed loss terms). `train_loop` reads top to bottom:
 restore the latest checkpoint, wrap for DDP, then per step fetch a batch, take an optimizer step,
 log, checkpoint; each concern is a named helper below. Random numbers drawn inside ``loss`` come
 from the torch generator reseeded at every step from (seed, step, rank), so a resumed run draws
@@ -141,10 +142,16 @@ class _StepTimer:
 
 # -- the optimizer -------------------------------------------------------------------------------
 def learning_rate(config: TrainConfig, step: int) -> float:
-    """Linear warm-up over ``warmup_steps`` (step 0 gets lr / warmup_steps), then constant."""
-    if config.warmup_steps <= 0:
-        return config.lr
-    return config.lr * min(1.0, (step + 1) / config.warmup_steps)
+    """Linear warm-up over ``warmup_steps`` (step 0 gets lr / warmup_steps), then constant, or
+    with ``lr_schedule = "cosine"`` half a cosine from lr (the end of the warm-up) down to
+    ``lr_final_fraction * lr`` (the last step, ``steps - 1``)."""
+    scale = min(1.0, (step + 1) / config.warmup_steps) if config.warmup_steps > 0 else 1.0
+    if config.lr_schedule == "cosine":
+        start, last = min(config.warmup_steps, config.steps - 1), config.steps - 1
+        progress = min(1.0, max(0.0, (step - start) / (last - start))) if last > start else 1.0
+        final = config.lr_final_fraction
+        scale *= final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+    return config.lr * scale
 
 
 def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
@@ -161,6 +168,8 @@ def optimizer_step(forward: nn.Module, model: nn.Module, optimizer: torch.optim.
     lr = learning_rate(config, step)
     for group in optimizer.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
+    if hasattr(model, "set_training_step"):  # losses with step-dependent (annealed) terms
+        model.set_training_step(step)
     torch.manual_seed(step_seed(config.seed, step, ctx.rank))
     terms = forward(to_device(batch, ctx.device))
     optimizer.zero_grad(set_to_none=True)

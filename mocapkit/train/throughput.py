@@ -71,6 +71,61 @@ def vae_throughput(device: torch.device, batch_size: int = 128, window: int = 25
             "fk_forward_backward_ms": 1000 * fk}
 
 
+VAE_PARTS = ("encoder_decoder_forward_ms", "fk_forward_ms", "loss_forward_ms",
+             "loss_fk_backward_ms", "encoder_decoder_backward_ms", "optimizer_ms")
+"""The parts of a VAE step `vae_step_parts` times, in the order they run."""
+
+
+def vae_step_parts(device: torch.device, config: VAEConfig = VAEConfig(), batch_size: int = 128,
+                   window: int = 256, repeats: int = 3) -> dict[str, float]:
+    """Where a VAE optimiser step's time goes, ms per part (`VAE_PARTS`: the median of each
+    over ``repeats`` steps after a warm-up), and ``windows_per_s`` of the whole step (median).
+
+    encoder_decoder_forward: encode, sample, decode; fk_forward: both poses (reference without
+    gradient) integrated and through the FK layer; loss_forward: the C.1 terms, KL and any
+    auxiliary terms; loss_fk_backward: backward from the loss until the reconstruction's
+    gradient is complete (through the terms and the FK layer); encoder_decoder_backward: the
+    rest of the backward; optimizer: Adam's update.
+    """
+    torch.manual_seed(0)
+    model = MotionVAE(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
+    features = 0.3 * torch.randn(batch_size, window, NUM_VAE_FEATURES, device=device)
+    mask = torch.ones(batch_size, window, dtype=torch.bool, device=device)
+
+    def now() -> float:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return time.perf_counter()
+
+    def step() -> list[float]:
+        marks = [now()]
+        out = model(features, mask)
+        marks.append(now())
+        frames = model.loss_frames(batch_size, window, device)
+        reference, pose = model.loss_poses(features, out["reconstruction"], mask, frames)
+        marks.append(now())
+        terms = model.loss_terms(features, mask, out, reference, pose, frames)
+        marks.append(now())
+        reached: list[float] = []
+        out["reconstruction"].register_hook(lambda grad: reached.append(now()))
+        optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        marks += [reached[0], now()]
+        optimizer.step()
+        marks.append(now())
+        return marks
+
+    step()  # warm-up
+    runs = [step() for _ in range(repeats)]
+    median = lambda values: sorted(values)[len(values) // 2]  # noqa: E731
+    parts = {name: 1000 * median([r[i + 1] - r[i] for r in runs])
+             for i, name in enumerate(VAE_PARTS)}
+    parts["step_ms"] = 1000 * median([r[-1] - r[0] for r in runs])
+    parts["windows_per_s"] = batch_size / (parts["step_ms"] / 1000)
+    return parts
+
+
 def prior_throughput(device: torch.device, batch_size: int = 32, repeats: int = 5
                      ) -> dict[str, float]:
     torch.manual_seed(0)

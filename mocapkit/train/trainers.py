@@ -49,9 +49,11 @@ class VAEData:
 def fit_vae(config: VAETrainConfig, data: VAEData, run: RunDir, ctx: DistContext
             ) -> dict[str, Any]:
     """Train the motion VAE; metrics ``train_mpjpe_cm`` / ``val_mpjpe_cm`` and the validation
-    root-orientation and joint-angle errors, on whole clips encoded and decoded at once."""
-    validate = (lambda m: {"mpjpe_cm": reconstruction_metrics(m, data.val_clips)["mpjpe_cm"]}
-                ) if data.val_clips else None
+    root-orientation (whole clip and per 256-frame window) and joint-angle errors, on whole clips
+    encoded and decoded at once; validation passes log MPJPE and the windowed orientation."""
+    logged = ("mpjpe_cm", "window_root_orientation_error_deg")
+    validate = (lambda m: {k: v for k, v in reconstruction_metrics(m, data.val_clips).items()
+                           if k in logged}) if data.val_clips else None
     model, result = _train_on_windows(
         lambda: MotionVAE(config.model, data.feature_mean, data.feature_std), data.windows,
         data.provenance, config, run, ctx, validate)
