@@ -67,8 +67,8 @@ def run_humanoid(
 @command(writes=True, reads=True)
 def quickstart(
     out: Path = typer.Option(..., "--out", "-o", help="Output directory (created)."),
-    lowlevel: bool = typer.Option(False, "--lowlevel/--no-lowlevel", help="Also train a tiny "
-                                  "V-MPO low-level policy (a few more minutes)."),
+    lowlevel: bool = typer.Option(False, "--with-lowlevel/--without-lowlevel", help="Also train "
+                                  "a tiny V-MPO low-level policy (a few more minutes)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
                                "cuda."),
 ) -> None:

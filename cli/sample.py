@@ -17,7 +17,7 @@ def sample(
                              "of the latents the prior was trained on)."),
     data: Path = typer.Option(None, "--data", help="Motion dataset holding the context clip "
                               "(default: the dataset those latents encode)."),
-    context: str = typer.Option(..., "--context", help="CLIP_ID:FRAME: continue the clip from "
+    context: str = typer.Option(..., "--from", help="CLIP_ID:FRAME: continue the clip from "
                                 "frame FRAME (0-based); the frames before it are the context."),
     seconds: float = typer.Option(..., "--seconds", "-s", help="Seconds to generate."),
     count: int = typer.Option(4, "--count", min=1, help="Continuations to sample."),
@@ -43,7 +43,7 @@ def sample(
     context_frames and the plausibility of the generated frames: joint-limit violations, foot
     skate, ground offset and penetration.
 
-    Example: mocapkit sample --prior runs/prior --context CMU_001_01:300 --seconds 5 --count 4
+    Example: mocapkit sample --prior runs/prior --from CMU_001_01:300 --seconds 5 --count 4
     --out runs/samples
     """
     from mocapkit.pipelines.representation import SampleConfig, sample_stage

@@ -55,6 +55,8 @@ class TrainConfig:
     """Whether a step is large enough to use several threads (the thread rule)."""
     step_unit: typing.ClassVar[str] = "optimizer steps"
     """What a step is (the x axis of RUN/curves.png)."""
+    draws_own_curves: typing.ClassVar[bool] = False
+    """The trainer writes RUN/curves.png itself (else `train` draws it from log.csv)."""
 
     def __post_init__(self) -> None:
         check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),

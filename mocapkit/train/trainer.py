@@ -62,7 +62,7 @@ def train(fit: Fit, config: TrainConfig, data: Any, out: str | Path, *, resume: 
         metrics = fit(config, data, run, ctx)
         if ctx.is_main:
             run.write_metrics(metrics)
-            if run.log_path.is_file():
+            if run.log_path.is_file() and not type(config).draws_own_curves:
                 plot_curves(run.log_path, run.path / CURVES_NAME,
                             x_label=type(config).step_unit, title=f"{run.path.name} "
                             f"({type(config).kind})")
