@@ -126,6 +126,10 @@ def vae(
                                               "(per rad; paper: 0)."),
     heading_loss_steps: int = typer.Option(None, "--heading-loss-steps", min=0, help="Steps "
                                            "over which it is annealed to 0 (0: constant)."),
+    joint_offset_std: float = typer.Option(None, "--joint-offset-std", min=0.0, help="Each "
+                                           "training window's hinges offset by one normal draw "
+                                           "of this std in units of each hinge's std "
+                                           "(augmentation; paper: 0)."),
     warmup_steps: int = WARMUP, checkpoint_every: int = CHECKPOINT_EVERY,
     eval_every: int = EVAL_EVERY, log_every: int = LOG_EVERY, workers: int = WORKERS,
     keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
@@ -164,7 +168,8 @@ def vae(
            "model.feature_loss_weight": feature_loss_weight,
            "model.feature_loss_steps": feature_loss_steps,
            "model.heading_loss_weight": heading_loss_weight,
-           "model.heading_loss_steps": heading_loss_steps})
+           "model.heading_loss_steps": heading_loss_steps,
+           "model.joint_offset_std": joint_offset_std})
     run_trainer(lambda ctx: train_vae_stage(data, run, config, resume=resumed, ctx=ctx), run,
                 config.device)
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_vae import DT, smooth_clip
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
@@ -35,7 +36,6 @@ from mocapkit.train.config import (
     vae_preset,
 )
 from mocapkit.train.loop import learning_rate
-from test_vae import DT, smooth_clip
 
 YAW_RATE = FEATURE_SLICES["yaw_rate"].start
 
@@ -163,6 +163,27 @@ def test_heading_term_integrates_the_yaw_rate_error(clips):
                                + 0.5 * expected.mean())
 
 
+def test_joint_offsets_shift_each_windows_hinges_by_one_draw(clips):
+    """Only the 56 hinge features move, by one offset per window and hinge (the same at every
+    frame), drawn with the configured std; eval mode and std 0 leave windows as they are."""
+    features = clips[0].repeat(200, 1, 1)  # 400 windows of 64 frames
+    joints = FEATURE_SLICES["joints"]
+    vae = make_vae(clips, joint_offset_std=0.5)
+    torch.manual_seed(3)
+    shifted = vae.augment(features)
+    offset = shifted - features
+    rest = torch.ones(features.shape[-1], dtype=torch.bool)
+    rest[joints] = False
+    assert (offset[..., rest] == 0).all()
+    torch.testing.assert_close(offset[..., joints], offset[:, :1, joints].expand(-1, 64, -1))
+    per_window = offset[:, 0, joints]
+    assert per_window.std().item() == pytest.approx(0.5, rel=0.05)
+    assert per_window.mean().abs().item() < 0.02
+    assert per_window[0].ne(per_window[1]).all()  # a fresh draw per window
+    assert vae.eval().augment(features) is features
+    assert make_vae(clips).augment(features) is features
+
+
 def test_the_loop_tells_the_model_its_step(clips, tmp_path):
     """Over a short run the annealed weight reaches 0: the final loss is the paper's."""
     from mocapkit.train.distributed import DistContext
@@ -237,14 +258,14 @@ def test_a_run_without_the_new_settings_loads_as_the_paper_preset():
     for key in ("preset", "lr_schedule", "lr_final_fraction"):
         del data[key]
     for key in ("loss_frame_stride", "feature_loss_weight", "feature_loss_steps",
-                "heading_loss_weight", "heading_loss_steps"):
+                "heading_loss_weight", "heading_loss_steps", "joint_offset_std"):
         del data["model"][key]
     assert config_from_dict(data, VAETrainConfig) == VAETrainConfig()
 
 
 def test_cli_preset_flags_override_and_resume_keeps_it(tmp_path):
-    from mocapkit.shards.writer import DatasetWriter
     from mocapkit.kinematics.motion_arrays import MOTION_ARRAYS
+    from mocapkit.shards.writer import DatasetWriter
     from mocapkit.sources.synthetic import synthetic_clip
 
     data = tmp_path / "data"

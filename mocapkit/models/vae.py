@@ -32,6 +32,9 @@ Settings beyond the paper (all off by default; `train vae --preset cpu` turns th
                        gradients on every dimension while the exp() rewards are still flat
   heading_loss_weight  + w(step) * mean |integrated heading error| (rad) over the window frames,
   heading_loss_steps   annealed the same way (0 steps: constant): yaw-rate bias accumulates
+  joint_offset_std     augmentation: each training window's hinge angles shifted by one normal
+                       draw per hinge (std in units of that hinge's training std), input and
+                       target alike: more poses than the few training trials hold
 
 Each annealed weight is ``weight * max(0, 1 - step / steps)`` (`annealed_weight`); the trainer
 tells the model its step (`MotionVAE.set_training_step`), so once both are 0 the objective is
@@ -74,6 +77,7 @@ class VAEConfig:
     feature_loss_steps: int = 0  # its linear anneal to 0 (0: constant)
     heading_loss_weight: float = 0.0  # auxiliary |integrated heading error| (rad), at step 0
     heading_loss_steps: int = 0  # its linear anneal to 0 (0: constant)
+    joint_offset_std: float = 0.0  # training windows' hinges offset by N(0, (std x s_j)^2)
 
     def __post_init__(self) -> None:
         check_fields(self, num_features=at_least(1), channels=at_least(1),
@@ -84,7 +88,8 @@ class VAEConfig:
                      loss_frame_stride=Rule(lambda k: isinstance(k, int) and k >= 1,
                                             "an integer >= 1"),
                      feature_loss_weight=at_least(0.0), feature_loss_steps=at_least(0),
-                     heading_loss_weight=at_least(0.0), heading_loss_steps=at_least(0))
+                     heading_loss_weight=at_least(0.0), heading_loss_steps=at_least(0),
+                     joint_offset_std=at_least(0.0))
 
 
 def annealed_weight(weight: float, steps: int, step: int) -> float:
@@ -229,11 +234,25 @@ class MotionVAE(nn.Module):
         bool (optional, True = valid)}`` (`MotionWindows` items): ``loss`` (to minimise) and its
         terms, scalars averaged over valid frames (``kl`` per latent dim; ``feature_mse`` and
         ``heading_error`` when their weights are set)."""
-        features, mask = batch[VAE_FEATURES_KEY], batch.get("mask")
+        features, mask = self.augment(batch[VAE_FEATURES_KEY]), batch.get("mask")
         out = self(features, mask)
         frames = self.loss_frames(features.shape[0], features.shape[1], features.device)
         reference, pose = self.loss_poses(features, out["reconstruction"], mask, frames)
         return self.loss_terms(features, mask, out, reference, pose, frames)
+
+    def augment(self, features: Tensor) -> Tensor:
+        """(B, T, 66) normalized training windows with every hinge angle j of a window offset
+        by one N(0, (``joint_offset_std`` s_j)^2) draw, s_j its training std (normalized units,
+        so hinges that never move stay put): nearby poses doing the same motion, input and
+        target alike; unchanged when ``joint_offset_std`` is 0 or in eval mode."""
+        if self.config.joint_offset_std <= 0 or not self.training:
+            return features
+        joints = FEATURE_SLICES["joints"]
+        offset = self.config.joint_offset_std * torch.randn(
+            features.shape[0], 1, joints.stop - joints.start, device=features.device,
+            dtype=features.dtype)
+        return torch.cat((features[..., :joints.start], features[..., joints] + offset,
+                          features[..., joints.stop:]), dim=-1)
 
     def loss_frames(self, batch: int, frames: int, device: torch.device | None = None
                     ) -> Tensor | None:

@@ -3,11 +3,11 @@
 A model exposes ``loss(batch) -> dict[str, Tensor]`` with a scalar ``"loss"`` to minimize (other
 entries are logged), optionally ``optimizer_groups()`` -> Adam parameter groups, each with an
 optional ``lr_scale`` (its learning rate over the schedule's), and optionally
-``set_training_step(step)``, called before each step's loss (for annealed loss terms). `train_loop` reads top to bottom:
-restore the latest checkpoint, wrap for DDP, then per step fetch a batch, take an optimizer step,
-log, checkpoint; each concern is a named helper below. Random numbers drawn inside ``loss`` come
-from the torch generator reseeded at every step from (seed, step, rank), so a resumed run draws
-what an uninterrupted one would.
+``set_training_step(step)``, called before each step's loss (for annealed loss terms).
+`train_loop` reads top to bottom: restore the latest checkpoint, wrap for DDP, then per step
+fetch a batch, take an optimizer step, log, checkpoint; each concern is a named helper below.
+Random numbers drawn inside ``loss`` come from the torch generator reseeded at every step from
+(seed, step, rank), so a resumed run draws what an uninterrupted one would.
 
 Learners with per-process state outside the model (an RL learner's environments) pass
 ``state``: an object with ``state_dict()`` / ``load_state_dict()`` whose every rank's state goes
