@@ -244,6 +244,7 @@ def test_presets_paper_is_the_default_and_cpu_records_itself():
     assert cpu.lr_schedule == "cosine" and cpu.model.feature_loss_weight > 0
     # the auxiliary term is gone well before the end: the final objective is the paper's
     assert 0 < cpu.model.feature_loss_steps < cpu.steps
+    assert 0 < cpu.model.heading_loss_steps <= cpu.steps and cpu.model.joint_offset_std > 0
     assert vae_preset("cpu", steps=7, **{"model.kl_weight": 0.1}).steps == 7
     with pytest.raises(UsageError, match="--preset"):
         vae_preset("gpu")

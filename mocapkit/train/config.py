@@ -101,13 +101,16 @@ VAE_PRESETS: dict[str, dict[str, Any]] = {
         "steps": 3000, "batch_size": 32, "window": 128, "lr": 1e-3, "warmup_steps": 100,
         "lr_schedule": "cosine", "lr_final_fraction": 0.05,
         "model.loss_frame_stride": 4, "model.feature_loss_weight": 1.0,
-        "model.feature_loss_steps": 1500,
+        "model.feature_loss_steps": 1500, "model.heading_loss_weight": 1.0,
+        "model.heading_loss_steps": 3000, "model.joint_offset_std": 0.25,
     },
 }
 """`train vae --preset NAME`: the settings that differ from `VAETrainConfig`'s defaults (the
-paper's). ``cpu``: what trains a useful VAE on a few minutes of motion within ~12 minutes on two
-CPU cores (see the README: shorter windows and batches, a higher learning rate decayed by a
-cosine, the FK terms on every 4th frame, and a feature-space MSE annealed away by mid-run)."""
+paper's). ``cpu``: what fits 4 CMU trials (~4,400 frames) in ~10 CPU-minutes and generalises to an
+unseen one (`examples/cmu_multiclip.py`, the README): shorter windows and batches, a higher
+learning rate decayed by a cosine, the FK terms on every 4th frame, a feature-space MSE annealed
+away by mid-run, an integrated-heading term annealed away by the end, and hinge-offset
+augmentation."""
 
 
 def vae_preset(name: str, **overrides: Any) -> VAETrainConfig:
