@@ -16,9 +16,11 @@ not the bottleneck).
 
 Then where a VAE step's time goes (`throughput.vae_step_parts`), ms per part at batch 128 x 256
 frames, for the paper's loss and for `--preset cpu`'s (the FK terms on every 4th frame plus the
-annealed feature MSE), in the same run: data (a `MotionWindows` batch), encoder/decoder forward,
-FK forward (both poses), loss forward, backward through the loss and FK, backward through the
-encoder/decoder, Adam; and each setting's windows/s (``speedup``: cpu over paper).
+annealed feature MSE and heading terms at their step-0 weights; its hinge-offset augmentation, a
+few elementwise operations, is left out), in the same run: data (a `MotionWindows` batch),
+encoder/decoder forward, FK forward (both poses), loss forward, backward through the loss and
+FK, backward through the encoder/decoder, Adam; and each setting's windows/s (``speedup``: cpu
+over paper).
 
     python benchmarks/train.py [--threads N] [--json]
 """
