@@ -29,18 +29,23 @@ from pathlib import Path
 STAGES = ("import", "train_bc", "encode", "train_prior", "train_highlevel")
 
 
-def mocapkit(*args: object) -> tuple[float, float]:
-    """Run ``mocapkit ARGS`` (output passed through); (CPU seconds of it and its children,
-    wall seconds). Exits on failure."""
+def mocapkit(*args: object) -> tuple[float, float, str]:
+    """Run ``mocapkit ARGS`` (its output passed through); (CPU seconds of it and its children,
+    wall seconds, its output). Exits on failure."""
     command = [sys.executable, "-m", "mocapkit.cli.app", *map(str, args)]
     print("$ mocapkit " + " ".join(map(str, args)), flush=True)
     before, wall = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
-    code = subprocess.call(command)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    lines = []
+    for line in process.stdout:
+        print(line, end="", flush=True)
+        lines.append(line)
+    code = process.wait()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if code != 0:
         sys.exit(f"mocapkit {args[0]} failed with exit code {code}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return cpu, time.perf_counter() - wall
+    return cpu, time.perf_counter() - wall, "".join(lines)
 
 
 def minari_root() -> Path:
@@ -55,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--generate-envs", type=int, default=2)
     parser.add_argument("--bc-steps", type=int, default=20_000,
                         help="BC optimizer steps (the paper's 200,000 take hours on a CPU)")
-    parser.add_argument("--prior-steps", type=int, default=10_000,
+    parser.add_argument("--prior-steps", type=int, default=3_000,
                         help="prior optimizer steps (the paper's 1,000,000 take days on a CPU)")
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--samples", type=int, default=150_000, help="per high-level run")
@@ -66,13 +71,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     args.out.mkdir(parents=True, exist_ok=True)
-    times: dict[str, dict[str, float]] = {}
+    times_path = args.out / "times.json"  # each step's time when it last ran (kept across runs)
+    times: dict[str, dict[str, float]] = \
+        json.loads(times_path.read_text()) if times_path.is_file() else {}
     dataset = minari_root() / args.dataset_id
     if not (dataset / "data").is_dir():
-        cpu, wall = mocapkit("d4rl", "generate", "antmaze", "--maze", "medium", "--mode",
-                             "diverse", "--samples", args.dataset_samples, "--dataset-id",
-                             args.dataset_id, "--envs", args.generate_envs)
+        cpu, wall, _ = mocapkit("d4rl", "generate", "antmaze", "--maze", "medium", "--mode",
+                                "diverse", "--samples", args.dataset_samples, "--dataset-id",
+                                args.dataset_id, "--envs", args.generate_envs)
         times["generate"] = {"cpu_s": cpu, "wall_s": wall}
+        times_path.write_text(json.dumps(times, indent=1))
     pipeline = args.out / "pipeline"
     settings = ["--bc-steps", args.bc_steps, "--prior-steps", args.prior_steps,
                 "--highlevel-preset", args.preset, "--highlevel-samples", args.samples,
@@ -80,9 +88,11 @@ def main(argv: list[str] | None = None) -> int:
                 "--highlevel-eval-every", args.eval_every, "--highlevel-eval-episodes",
                 args.eval_episodes, "--device", "cpu"]
     for stage in STAGES:  # one command per stage: each one's CPU time
-        cpu, wall = mocapkit("run", "antmaze", args.dataset_id, "--out", pipeline, "--stages",
-                             stage, *settings)
-        times[stage] = {"cpu_s": cpu, "wall_s": wall}
+        cpu, wall, output = mocapkit("run", "antmaze", args.dataset_id, "--out", pipeline,
+                                     "--stages", stage, *settings)
+        if f"ran {stage}" in output:
+            times[stage] = {"cpu_s": cpu, "wall_s": wall}
+            times_path.write_text(json.dumps(times, indent=1))
 
     from mocapkit.plots.compare import format_summary, read_curve, summary
 
@@ -106,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     for stage, spent in times.items():
         print(f"{stage:16s} {spent['cpu_s'] / 60:7.1f} CPU-min  {spent['wall_s'] / 60:7.1f} "
               "wall-min")
-    print(f"total {total_cpu_h:.2f} CPU-hours (this invocation; finished stages are skipped)")
+    print(f"total {total_cpu_h:.2f} CPU-hours (each step when it last ran)")
     for integration, ok in accepted.items():
         print(f"{integration}: {'beats' if ok else 'does NOT beat'} none's last-3 return on "
               "every seed")

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
 from mocapkit.errors import UsageError
+from mocapkit.fileio import plain_permissions
 
 F = TypeVar("F", bound=Callable)
 
@@ -272,9 +273,7 @@ def make_staging_dir(output: str | Path) -> Path:
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    staging.chmod(0o777 & ~umask)
+    plain_permissions(staging)
     _write_owner(staging)
     _staging.add(staging)
     return staging

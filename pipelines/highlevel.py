@@ -24,7 +24,7 @@ from mocapkit.highlevel.evaluation import evaluate
 from mocapkit.highlevel.tasks import antmaze_map
 from mocapkit.highlevel.trainer import HighLevelData, build_integration, build_task, fit_highlevel
 from mocapkit.offline.evaluate import check_prior_for
-from mocapkit.outputs import writes
+from mocapkit.outputs import install_staged_dir, make_staging_dir, writes
 from mocapkit.pipelines.representation import input_path
 from mocapkit.plots.antmaze import plot_maze_paths
 from mocapkit.runs import load_run
@@ -95,7 +95,7 @@ def rollout_highlevel(run: str | Path, episodes: int, out: str | Path, *,
                            torch_device, records)
     finally:
         task.close()
-    out.mkdir(parents=True, exist_ok=True)
+    staging = make_staging_dir(out)  # the folder appears complete or not at all
     report = {"run": str(high.run), "checkpoint_sha256": high.checkpoint_sha256,
               "task": config.task, "integration": config.integration, "episodes": episodes,
               "max_steps": config.max_episode_steps, **figures,
@@ -105,9 +105,10 @@ def rollout_highlevel(run: str | Path, episodes: int, out: str | Path, *,
         records.sort(key=lambda r: r["episode"])
         maze_map = antmaze_map(config.env_id, config.env_kwargs)
         plot_maze_paths(maze_map, [r["xy"] for r in records], [r["goal"] for r in records],
-                        out / ROLLOUT_PATHS, eval_map=maze_map,
+                        staging / ROLLOUT_PATHS, eval_map=maze_map,
                         title=f"{high.run.name}: {config.integration}, {episodes} episodes, "
                               f"success {figures['success_rate']:.0%}")
         report["paths"] = str(out / ROLLOUT_PATHS)
-    write_json_atomic(out / ROLLOUT_JSON, report)
+    write_json_atomic(staging / ROLLOUT_JSON, report)
+    install_staged_dir(staging, out)
     return report

@@ -428,3 +428,21 @@ def test_the_thread_rule(monkeypatch):
         burner.kill()
         burner.wait()
     assert np.isfinite(threads.busy_other_cpus(0.1) or 0.0)
+
+
+def test_atomic_files_and_staging_folders_get_the_umask_permissions(tmp_path):
+    """mkstemp / mkdtemp make 0600 / 0700 entries: a colleague on a shared machine could not
+    read a run's config.json or curves.png."""
+    from mocapkit.fileio import atomic_path
+    from mocapkit.outputs import discard_staging, make_staging_dir
+
+    saved = os.umask(0o022)
+    try:
+        with atomic_path(tmp_path / "config.json") as tmp:
+            tmp.write_text("{}")
+        staging = make_staging_dir(tmp_path / "out")
+        assert (staging.stat().st_mode & 0o777) == 0o755
+        discard_staging(staging)
+    finally:
+        os.umask(saved)
+    assert ((tmp_path / "config.json").stat().st_mode & 0o777) == 0o644
