@@ -53,6 +53,7 @@ from mocapkit.envs.antgoal import (
 )
 from mocapkit.errors import UsageError
 from mocapkit.fileio import read_json
+from mocapkit.rl.env_state import EnvStateCheckpoint
 from mocapkit.rl.ppo import PPOConfig, PPOLearner, gae, gaussian_log_prob
 from mocapkit.train.config import TrainConfig
 from mocapkit.train.distributed import DistContext
@@ -192,7 +193,7 @@ def build_learner(config: AntGoalTrainConfig) -> PPOLearner:
 
 
 # -- rollouts -----------------------------------------------------------------------------------
-class GoalRolloutCollector:
+class GoalRolloutCollector(EnvStateCheckpoint):
     """Serves `PPOLearner` minibatches: at the first loop step of every iteration it steps the
     ants ``unroll`` times with the current policy (noise from (seed, iteration, rank)), computes
     GAE, then updates the input normaliser; the iteration's minibatches follow in an order
@@ -299,20 +300,6 @@ class GoalRolloutCollector:
                                         else float("nan"))}
         self._reset_counters()
         return out
-
-    # -- checkpointing (between iterations; weights-only loadable) ------------------------------
-    def state_dict(self) -> dict:
-        env = self.env.get_state()
-        arrays = {name: torch.from_numpy(np.asarray(value)) for name, value in env.items()
-                  if name != "rng"}
-        return {"env": arrays, "env_rng": env["rng"],
-                "observations": torch.from_numpy(self.observations.copy())}
-
-    def load_state_dict(self, state: dict) -> None:
-        env = {name: value.numpy() for name, value in state["env"].items()}
-        env["rng"] = state["env_rng"]
-        self.env.set_state(env)
-        self.observations = state["observations"].numpy().copy()
 
 
 # -- evaluation ---------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from mocapkit.clip import Clip
 from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
+from mocapkit.rl.env_state import EnvStateCheckpoint
 from mocapkit.rl.networks import ObservationLayout
 from mocapkit.rl.vmpo import VMPOLearner
 from mocapkit.train.sampling import stream_seed
@@ -32,7 +33,7 @@ def observation_vector(observations: dict[str, np.ndarray], layout: ObservationL
                           dtype=np.float32)
 
 
-class RolloutCollector:
+class RolloutCollector(EnvStateCheckpoint):
     """Steps one process's environments with the learner's target policy and returns one
     unroll per `collect` call as a `VMPOLearner` batch (CPU tensors).
 
@@ -119,20 +120,6 @@ class RolloutCollector:
                "train_episode_return": self.episode_return / episodes}
         self._reset_counters()
         return out
-
-    # -- checkpointing (weights-only loadable: tensors and plain data) ---------------------------
-    def state_dict(self) -> dict:
-        env = self.env.get_state()
-        arrays = {name: torch.from_numpy(np.asarray(value)) for name, value in env.items()
-                  if name != "rng"}
-        return {"env": arrays, "env_rng": env["rng"],
-                "observations": torch.from_numpy(self.observations.copy())}
-
-    def load_state_dict(self, state: dict) -> None:
-        env = {name: value.numpy() for name, value in state["env"].items()}
-        env["rng"] = state["env_rng"]
-        self.env.set_state(env)
-        self.observations = state["observations"].numpy().copy()
 
 
 # -- evaluation -----------------------------------------------------------------------------------
