@@ -207,7 +207,6 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
             log(f"[train_highlevel] {path.name}: {'continuing' if resume else 'training'}")
             train_highlevel_stage(run_config, bc, prior_path, path, resume=resume)
         curves = [read_curve(path) for path in runs]
-        remove_output(out / COMPARE_PNG)
         plot_comparison(curves, out / COMPARE_PNG)
         log(format_summary(summary(curves)))
         return {"compare": str(out / COMPARE_PNG), **{path.name: str(path) for path in runs}}

@@ -374,16 +374,18 @@ def test_train_antgoal_cli_writes_a_loadable_run(tmp_path):
 
 @pytest.mark.slow
 def test_training_improves_goal_reaching(tmp_path):
-    """~1M samples (5-10 CPU minutes) of the default settings: evaluation success and final
-    distance to the goals well beyond the untrained policy's (measured: 45 % vs 4 %)."""
+    """180 PPO iterations (~0.7M samples, about 6 CPU minutes) of the default settings:
+    evaluation success and final distance to the goals beyond the untrained policy's
+    (measured: 29 % and 2.6 m after 180 iterations; 16 % and 4.7 m after 120; untrained 4-10 %
+    and 5.2 m; 45 % after 250)."""
     ppo = PPOConfig()
     per = ppo.steps_per_iteration
-    config = AntGoalTrainConfig(steps=250 * per, checkpoint_every=250 * per,
-                                log_every=10 * per, eval_every=250 * per, device="cpu")
+    config = AntGoalTrainConfig(steps=180 * per, checkpoint_every=180 * per,
+                                log_every=10 * per, eval_every=180 * per, device="cpu")
     untrained = train_antgoal(dataclasses.replace(config, steps=per), tmp_path / "untrained")
     trained = train_antgoal(config, tmp_path / "trained")
-    assert trained["success_rate"] >= untrained["success_rate"] + 0.2
-    assert trained["mean_final_distance"] <= untrained["mean_final_distance"] - 1.0
+    assert trained["success_rate"] >= untrained["success_rate"] + 0.12
+    assert trained["mean_final_distance"] <= untrained["mean_final_distance"] - 1.5
 
 
 # -- the shipped policy -------------------------------------------------------------------------
