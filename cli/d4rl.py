@@ -318,6 +318,9 @@ _HL_EVAL_EVERY = typer.Option(None, "--highlevel-eval-every", min=1, help="train
                               "samples between evaluations (default: a tenth of the samples).")
 _HL_EVAL_EPISODES = typer.Option(None, "--highlevel-eval-episodes", min=1, help="train_"
                                  "highlevel: episodes per evaluation (default 50).")
+_HL_WORKERS = typer.Option(None, "--highlevel-workers", min=1, help="train_highlevel: runs "
+                           "trained at once, a process each (default 1; give each its own "
+                           "core: runs use 1 thread).")
 
 
 @command(writes=True, reads=True)
@@ -327,7 +330,8 @@ def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
                 highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
                 highlevel_eval_every: int = _HL_EVAL_EVERY,
-                highlevel_eval_episodes: int = _HL_EVAL_EPISODES) -> None:
+                highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
+                highlevel_workers: int = _HL_WORKERS) -> None:
     """AntMaze: import -> train bc (8-d latents) -> encode -> train prior, resumably; then,
     opted into with --stages, train_highlevel: one high-level SAC run per prior integration and
     seed and OUT/compare.png of them (the paper's Fig. 8 at the chosen scale).
@@ -337,14 +341,15 @@ def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
     OUT/highlevel/INTEGRATION-seedK, OUT/compare.png.
 
     Example: mocapkit run antmaze mocapkit/antmaze-medium-diverse-v1 --out runs/antmaze
-    --stages import,train_bc,encode,train_prior,train_highlevel --seeds 0,1
+    --stages import,train_bc,encode,train_prior,train_highlevel --seeds 0,1 --highlevel-workers 2
     """
     _run_offline("antmaze", source, out, stages, bc_steps=bc_steps, prior_steps=prior_steps,
                  bc_batch_size=bc_batch_size, seed=seed, device=device,
                  highlevel_samples=highlevel_samples, seeds=seeds,
                  highlevel_preset=highlevel_preset, integrations=integrations,
                  highlevel_eval_every=highlevel_eval_every,
-                 highlevel_eval_episodes=highlevel_eval_episodes)
+                 highlevel_eval_episodes=highlevel_eval_episodes,
+                 highlevel_workers=highlevel_workers)
 
 
 @command(writes=True, reads=True)
@@ -354,7 +359,8 @@ def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
                 highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
                 highlevel_eval_every: int = _HL_EVAL_EVERY,
-                highlevel_eval_episodes: int = _HL_EVAL_EPISODES) -> None:
+                highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
+                highlevel_workers: int = _HL_WORKERS) -> None:
     """Kitchen: import -> train bc (10-d latents, 4 stacked observations) -> encode -> train
     prior, resumably; train_highlevel (opt-in with --stages) as in `run antmaze`.
 
@@ -369,4 +375,5 @@ def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                  highlevel_samples=highlevel_samples, seeds=seeds,
                  highlevel_preset=highlevel_preset, integrations=integrations,
                  highlevel_eval_every=highlevel_eval_every,
-                 highlevel_eval_episodes=highlevel_eval_episodes)
+                 highlevel_eval_episodes=highlevel_eval_episodes,
+                 highlevel_workers=highlevel_workers)

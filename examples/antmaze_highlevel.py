@@ -9,7 +9,7 @@ and writes OUT/summary.json and OUT/pipeline/compare.png. Re-running continues w
 (the dataset is kept, the pipeline skips finished stages and resumes killed runs).
 
     python examples/antmaze_highlevel.py [--out runs/antmaze_highlevel] [--samples 150000]
-        [--seeds 0,1] [--dataset-id mocapkit/antmaze-medium-diverse-v1]
+        [--seeds 0,1] [--workers 2] [--dataset-id mocapkit/antmaze-medium-diverse-v1]
 
 The Minari dataset goes to $MINARI_DATASETS_PATH (default ~/.minari/datasets). The paper's scale
 is `--preset offline --samples 3000000` (README: its measured cost per sample).
@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--integrations", default="none,explore,regularize,options")
     parser.add_argument("--eval-every", type=int, default=15_000)
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=2,
+                        help="high-level runs trained at once, a process and a core each")
     args = parser.parse_args(argv)
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
                 "--highlevel-preset", args.preset, "--highlevel-samples", args.samples,
                 "--seeds", args.seeds, "--integrations", args.integrations,
                 "--highlevel-eval-every", args.eval_every, "--highlevel-eval-episodes",
-                args.eval_episodes, "--device", "cpu"]
+                args.eval_episodes, "--highlevel-workers", args.workers, "--device", "cpu"]
     for stage in STAGES:  # one command per stage: each one's CPU time
         cpu, wall, output = mocapkit("run", "antmaze", args.dataset_id, "--out", pipeline,
                                      "--stages", stage, *settings)

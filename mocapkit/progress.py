@@ -15,6 +15,8 @@ import time
 PERIOD_ENV = "MOCAPKIT_PROGRESS_EVERY"
 DEFAULT_PERIOD_S = 30.0
 BAR_REFRESH_S = 0.5
+bars_allowed = True
+"""False in worker processes that share a terminal: they print lines instead of bars."""
 
 
 def line_period() -> float:
@@ -34,7 +36,7 @@ class Progress:
                  unit: str = "steps", enabled: bool = True, terminal: bool | None = None):
         self.label, self.total, self.unit = label, total, unit
         self.enabled = enabled
-        self.terminal = sys.stderr.isatty() if terminal is None else terminal
+        self.terminal = (bars_allowed and sys.stderr.isatty()) if terminal is None else terminal
         self.start_done = self.done = start
         self.started = self.last_shown = time.perf_counter()
         self.figures: dict[str, object] = {}

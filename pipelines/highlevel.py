@@ -7,14 +7,19 @@ record the encoder checkpoint's sha256, else `ProvenanceError`), resolves the ta
 environment and dimensions from the low level (`resolve_highlevel_config`) and trains
 (`mocapkit.highlevel.trainer.fit_highlevel`). Checkpoints record the low level's checkpoint
 (as the encoder), its dataset's manifest and the prior's checkpoint; a resume with other
-inputs is refused.
+inputs is refused. `train_highlevel_runs` trains several such runs, one after another or in
+``workers`` processes at once (the train_highlevel stage of `mocapkit run`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import os
+import signal
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from mocapkit import provenance
 from mocapkit.errors import UsageError
@@ -60,6 +65,53 @@ def train_highlevel_stage(config: HighLevelTrainConfig, lowlevel: str | Path | N
     data = HighLevelData(low.model, None if prior_run is None else prior_run.model, record)
     build_integration(config, data.prior, config.envs)  # settings the prior cannot take
     return train(fit_highlevel, config, data, out, resume=resume, ctx=ctx)
+
+
+HighLevelJob = tuple[HighLevelTrainConfig, Path, "Path | None", Path, bool]
+"""One run of `train_highlevel_runs`: (config, low level, prior, out, resume)."""
+
+
+def train_highlevel_runs(jobs: Sequence[HighLevelJob], workers: int = 1) -> None:
+    """`train_highlevel_stage` for each of ``jobs``: in this process one after another, or,
+    with ``workers`` > 1, in that many spawned processes at once (each run in a process of its
+    own, progress as lines; a run's numbers do not depend on ``workers``). The first failure
+    or an interrupt stops the others (SIGTERM: they stop as an interrupted command does, so
+    a re-run continues them from their latest checkpoint); workers also end with this
+    process however it ends (Linux)."""
+    workers = max(1, min(workers, len(jobs)))
+    if workers == 1:
+        for job in jobs:
+            train_highlevel_stage(*job)
+        return
+    pool = multiprocessing.get_context("spawn").Pool(
+        workers, initializer=_init_worker, initargs=(os.getpid(),), maxtasksperchild=1)
+    try:
+        for _ in pool.imap_unordered(_train_job, jobs):
+            pass
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _train_job(job: HighLevelJob) -> None:
+    train_highlevel_stage(*job)
+
+
+def _init_worker(parent_pid: int) -> None:
+    """A worker handles SIGINT / SIGTERM like a command, writes progress as lines (bars from
+    several processes would garble a terminal) and is sent SIGTERM when its parent dies."""
+    from mocapkit import interrupts, progress
+
+    interrupts.install()
+    progress.bars_allowed = False
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
+            os.kill(os.getpid(), signal.SIGTERM)
 
 
 ROLLOUT_JSON = "eval.json"

@@ -10,7 +10,8 @@ command.
     DIR/highlevel/<integration>-seed<k>/
                     train_highlevel (opt-in): `mocapkit train highlevel` over DIR/bc, one run
                                  per integration (none, explore, regularize, options) and
-                                 seed; DIR/compare.png (`mocapkit compare` of them all)
+                                 seed, ``highlevel_workers`` of them at once;
+                                 DIR/compare.png (`mocapkit compare` of them all)
     DIR/pipeline.json            what finished, with the key of its inputs (`runner`)
 
 Stage keys hash the settings and the content of the inputs (the Minari data file's sha256, the
@@ -37,10 +38,11 @@ from mocapkit.highlevel.config import (
     resolve_highlevel_config,
 )
 from mocapkit.highlevel.tasks import antmaze_task
+from mocapkit.offline.evaluate import env_spec_of
 from mocapkit.offline.models import BCTrainConfig, bc_config, resolve_bc_config
 from mocapkit.offline.training import check_env, fit_bc, open_offline
 from mocapkit.outputs import writes
-from mocapkit.pipelines.highlevel import train_highlevel_stage
+from mocapkit.pipelines.highlevel import train_highlevel_runs
 from mocapkit.pipelines.representation import (
     default_prior_config,
     encode_stage,
@@ -95,6 +97,7 @@ class OfflinePipelineConfig:
     integrations: tuple[str, ...] = INTEGRATION_ORDER
     highlevel_eval_every: int | None = None  # None: a tenth of highlevel_samples
     highlevel_eval_episodes: int | None = None  # None: the preset's (50)
+    highlevel_workers: int = 1  # runs trained at once, a process each
 
     def bc_config(self) -> BCTrainConfig:
         """`train bc`'s defaults for the environment (App. C.6) with these overrides."""
@@ -110,8 +113,6 @@ class OfflinePipelineConfig:
     def highlevel_configs(self, data: Path) -> dict[Path, HighLevelTrainConfig]:
         """The high-level runs of train_highlevel (by their directory) for the imported
         dataset ``data`` (AntMaze: its maze's task)."""
-        from mocapkit.offline.evaluate import env_spec_of
-
         task = "kitchen" if self.env == "kitchen" else \
             antmaze_task(*env_spec_of(open_offline(data)))
         eval_every = self.highlevel_eval_every if self.highlevel_eval_every is not None else \
@@ -193,6 +194,7 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
         low = load_run(bc, expect="bc", flag="DIR/bc ")
         lowlevel_sha256 = low.checkpoint_sha256
         runs = config.highlevel_configs(data)
+        jobs = []
         for path, run_config in runs.items():
             prior_path = None if run_config.integration == "none" else prior
 
@@ -205,7 +207,8 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
             resume = resumable_run(path, run_config, lowlevel_sha256, resolve=resolve,
                                    data_key=prov.ENCODER_CHECKPOINT)
             log(f"[train_highlevel] {path.name}: {'continuing' if resume else 'training'}")
-            train_highlevel_stage(run_config, bc, prior_path, path, resume=resume)
+            jobs.append((run_config, bc, prior_path, path, resume))
+        train_highlevel_runs(jobs, config.highlevel_workers)
         curves = [read_curve(path) for path in runs]
         plot_comparison(curves, out / COMPARE_PNG)
         log(format_summary(summary(curves)))

@@ -365,9 +365,10 @@ def test_run_antmaze_train_highlevel_stage_compares_integrations_and_resumes(
 
     pretrain = ["pipe/antmaze-random-v0", "--bc-steps", 10, "--bc-batch-size", 16,
                 "--prior-steps", 2, "--device", "cpu"]
-    whole = tmp_path / "whole"
+    whole = tmp_path / "whole"  # its runs trained 2 at once; "killed" below trains them serially
     first = one_line(invoke("run", "antmaze", *pretrain, "--out", whole, *HIGHLEVEL_STAGE,
-                            "--stages", "import,train_bc,encode,train_prior,train_highlevel"))
+                            "--stages", "import,train_bc,encode,train_prior,train_highlevel",
+                            "--highlevel-workers", 2))
     assert "[train_highlevel] running" in first and "compare.png" in first
     names = ["none-seed0", "none-seed1", "options-seed0", "options-seed1"]
     assert sorted(p.name for p in (whole / "highlevel").iterdir()) == names
@@ -393,7 +394,8 @@ def test_run_antmaze_train_highlevel_stage_compares_integrations_and_resumes(
                             "--stages", "train_highlevel"))
     assert "[train_highlevel] up to date, skipped" in again
 
-    # killed after the first run's first checkpoint, the stage continues that run exactly
+    # killed after the first run's first checkpoint, the stage continues that run exactly (and
+    # one run after another gives what 2 processes gave)
     killed = tmp_path / "killed"
     invoke("run", "antmaze", *pretrain, "--out", killed)
     env, marker = paused(tmp_path, "highlevel-checkpointed")

@@ -31,6 +31,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from mocapkit.envs.mjdata_batch import reset_datas
+
 FRAME_SKIP = 5
 """Physics steps per control step (gymnasium's ``AntEnv``)."""
 OBSERVATION_SIZE = 27
@@ -81,16 +83,10 @@ class AntBatch:
     def set_qpos_qvel(self, env_ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """gymnasium's reset of ants ``env_ids`` (K,) to qpos (K, 15), qvel (K, 14):
         ``mj_resetData``, set, ``mj_forward``."""
-        model = self.model
-        for k, env in enumerate(env_ids):
-            data = self.datas[env]
-            mujoco.mj_resetData(model, data)
-            data.qpos[:] = qpos[k]
-            data.qvel[:] = qvel[k]
-            mujoco.mj_forward(model, data)
-            self._warnings[env] = data.warning.number.sum()
-            self.qpos[env] = data.qpos
-            self.qvel[env] = data.qvel
+        reset_datas(self.model, self.datas, env_ids, qpos, qvel, self._warnings)
+        for env in env_ids:
+            self.qpos[env] = self.datas[env].qpos
+            self.qvel[env] = self.datas[env].qvel
 
     def step(self, actions: np.ndarray) -> np.ndarray:
         """Apply actions (N, 8) (clamped to [-1, 1] by MuJoCo) for `FRAME_SKIP` physics steps.

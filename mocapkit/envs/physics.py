@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields
 import mujoco
 import numpy as np
 
+from mocapkit.envs.mjdata_batch import reset_datas
 from mocapkit.kinematics import v2020
 
 TOUCH_THRESHOLD = 1e-3
@@ -124,13 +125,7 @@ class HumanoidBatch:
         flags = model.opt.disableflags
         model.opt.disableflags = flags | mujoco.mjtDisableBit.mjDSBL_ACTUATION
         try:
-            for k, env in enumerate(env_ids):
-                data = self.datas[env]
-                mujoco.mj_resetData(model, data)
-                data.qpos[:] = qpos[k]
-                data.qvel[:] = qvel[k]
-                mujoco.mj_forward(model, data)
-                self._warnings[env] = data.warning.number.sum()
+            reset_datas(model, self.datas, env_ids, qpos, qvel, self._warnings)
         finally:
             model.opt.disableflags = flags
         self.read(env_ids)

@@ -341,7 +341,7 @@ def _train(state: HighLevelRun, config: HighLevelTrainConfig, run: RunDir) -> di
         return state.metrics()  # finished already
     log = CsvLog(run.log_path, resume_step=state.samples)
     evals = EvalLog(run.path / EVAL_CSV, state.samples)
-    progress = Progress("highlevel", config.samples, state.samples, unit="samples")
+    progress = Progress(f"highlevel {run.path.name}", config.samples, state.samples, unit="samples")
     points = [p for p in config.eval_points() if p > state.samples]
     interval = _Interval()
     state.start_segment()
