@@ -7,7 +7,7 @@ record the encoder checkpoint's sha256, else `ProvenanceError`), resolves the ta
 environment and dimensions from the low level (`resolve_highlevel_config`) and trains
 (`mocapkit.highlevel.trainer.fit_highlevel`). Checkpoints record the low level's checkpoint
 (as the encoder), its dataset's manifest and the prior's checkpoint; a resume with other
-inputs is refused. `train_highlevel_runs` trains several such runs, one after another or in
+inputs is refused. `train_highlevel_runs` trains several such runs, one after another or
 ``workers`` processes at once (the train_highlevel stage of `mocapkit run`).
 """
 
@@ -15,14 +15,16 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import Any, Sequence
 
 from mocapkit import provenance
-from mocapkit.errors import UsageError
+from mocapkit.errors import MocapkitError, UsageError
 from mocapkit.fileio import is_occupied, write_json_atomic
 from mocapkit.highlevel.config import HighLevelTrainConfig, resolve_highlevel_config
 from mocapkit.highlevel.evaluation import evaluate
@@ -67,51 +69,88 @@ def train_highlevel_stage(config: HighLevelTrainConfig, lowlevel: str | Path | N
     return train(fit_highlevel, config, data, out, resume=resume, ctx=ctx)
 
 
+WORKER_STOP_S = 1.0
+"""Seconds stopped workers have to end by themselves (so that the command ends within 2 s)."""
 HighLevelJob = tuple[HighLevelTrainConfig, Path, "Path | None", Path, bool]
 """One run of `train_highlevel_runs`: (config, low level, prior, out, resume)."""
 
 
 def train_highlevel_runs(jobs: Sequence[HighLevelJob], workers: int = 1) -> None:
     """`train_highlevel_stage` for each of ``jobs``: in this process one after another, or,
-    with ``workers`` > 1, in that many spawned processes at once (each run in a process of its
-    own, progress as lines; a run's numbers do not depend on ``workers``). The first failure
-    or an interrupt stops the others (SIGTERM: they stop as an interrupted command does, so
-    a re-run continues them from their latest checkpoint); workers also end with this
-    process however it ends (Linux)."""
-    workers = max(1, min(workers, len(jobs)))
-    if workers == 1:
+    with ``workers`` > 1, each in a spawned process of its own, that many at once (progress
+    as lines; a run's numbers do not depend on ``workers``). The first failure is raised here
+    after the other runs are stopped; stopped runs (and all of them on an interrupt) end as an
+    interrupted command does, so a re-run continues them from their latest checkpoint.
+    Workers are sent SIGTERM when this process dies, however it dies (Linux)."""
+    if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
             train_highlevel_stage(*job)
         return
-    pool = multiprocessing.get_context("spawn").Pool(
-        workers, initializer=_init_worker, initargs=(os.getpid(),), maxtasksperchild=1)
+    context = multiprocessing.get_context("spawn")
+    waiting, running = list(jobs), {}  # running: process -> the end of its result pipe
     try:
-        for _ in pool.imap_unordered(_train_job, jobs):
-            pass
-        pool.close()
-    finally:
-        pool.terminate()
-        pool.join()
+        while waiting or running:
+            while waiting and len(running) < workers:
+                receive, send = context.Pipe(duplex=False)
+                process = context.Process(target=_worker, args=(waiting.pop(0), os.getpid(),
+                                                                send), daemon=True)
+                process.start()
+                send.close()
+                running[process] = receive
+            multiprocessing.connection.wait([process.sentinel for process in running])
+            for process in [process for process in running if not process.is_alive()]:
+                error = _received(running.pop(process))
+                if error is None and process.exitcode != 0:
+                    error = MocapkitError(f"a train_highlevel worker ended with exit code "
+                                          f"{process.exitcode}")
+                if error is not None:
+                    raise error
+    finally:  # stop the others: SIGTERM, then SIGKILL for any still running after 1 s
+        for process in running:
+            process.terminate()
+        deadline = time.monotonic() + WORKER_STOP_S
+        for process in running:
+            process.join(max(0.0, deadline - time.monotonic()))
+            if process.is_alive():
+                process.kill()
+                process.join()
 
 
-def _train_job(job: HighLevelJob) -> None:
-    train_highlevel_stage(*job)
+def _received(receive) -> BaseException | None:
+    """The error a worker sent, if any."""
+    try:
+        return receive.recv() if receive.poll() else None
+    except EOFError:  # it sent nothing
+        return None
+    except Exception as error:  # it did not unpickle
+        return MocapkitError(f"a train_highlevel worker failed: {error}")
 
 
-def _init_worker(parent_pid: int) -> None:
-    """A worker handles SIGINT / SIGTERM like a command, writes progress as lines (bars from
-    several processes would garble a terminal) and is sent SIGTERM when its parent dies."""
+def _worker(job: HighLevelJob, parent_pid: int, send) -> None:
+    """A worker process of `train_highlevel_runs`: one run, handling SIGINT / SIGTERM as a
+    command does, progress as lines (bars from several processes would garble a terminal);
+    its error, if any, goes back through ``send``."""
     from mocapkit import interrupts, progress
 
-    interrupts.install()
-    progress.bars_allowed = False
     if sys.platform.startswith("linux"):
         import ctypes
 
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
-        if os.getppid() != parent_pid:  # the parent died before prctl took effect
-            os.kill(os.getpid(), signal.SIGTERM)
+        if os.getppid() != parent_pid:  # the parent died before that took effect
+            return
+    interrupts.install()
+    progress.bars_allowed = False
+    try:
+        train_highlevel_stage(*job)
+    except interrupts.Interrupted as stop:
+        sys.exit(stop.exit_code)
+    except BaseException as error:  # sent back whole where it pickles, else as its message
+        try:
+            send.send(error)
+        except Exception:
+            send.send(MocapkitError(f"{type(error).__name__}: {error}"))
+        sys.exit(1)
 
 
 ROLLOUT_JSON = "eval.json"
