@@ -22,6 +22,7 @@ import torch
 from scipy import stats
 
 from mocapkit import provenance
+from mocapkit.errors import UsageError
 from mocapkit.highlevel.config import highlevel_config
 from mocapkit.highlevel.integrations import (
     Explore,
@@ -34,9 +35,9 @@ from mocapkit.highlevel.replay import ReplayBuffer
 from mocapkit.highlevel.sac import SACConfig, SACLearner
 from mocapkit.highlevel.trainer import HighLevelData, fit_highlevel
 from mocapkit.models.prior import LatentPrior, PriorConfig
-from mocapkit.pipelines.highlevel import train_highlevel_stage
+from mocapkit.pipelines.highlevel import train_highlevel_runs, train_highlevel_stage
 from mocapkit.runs import load_run
-from mocapkit.train.run_dir import load_checkpoint
+from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.trainer import train
 
 from cli_helpers import assert_picture, invoke, one_line, read_log
@@ -491,6 +492,20 @@ def test_train_highlevel_on_kitchen_learns_through_the_pipeline(kitchen, tmp_pat
     assert float(log[-1]["prior_delta"]) == pytest.approx(0.01 * (1 - 60 / 500_000))
 
 
+# -- runs in worker processes (`run antmaze --highlevel-workers`) --------------------------------
+def test_a_failing_worker_run_stops_the_others_and_its_error_is_raised_whole(antmaze, tmp_path):
+    bc, prior = antmaze
+    long_run = small("antmaze-medium", "explore", samples=1_000_000, eval_every=0)
+    jobs = [(small("antmaze-medium"), tmp_path / "no-such-run", None, tmp_path / "bad", False),
+            (long_run, bc, prior, tmp_path / "long", False)]
+    started = time.monotonic()
+    with pytest.raises(UsageError, match="no-such-run: not a run directory"):
+        train_highlevel_runs(jobs, workers=2)
+    assert time.monotonic() - started < 60  # the long run (hours) was stopped
+    assert not (tmp_path / "bad").exists()
+    assert not RunDir(tmp_path / "long").final_checkpoint.exists()
+
+
 # -- exact resume --------------------------------------------------------------------------------
 KILLED_RUN = """
 import sys
@@ -624,7 +639,6 @@ def test_rollout_replays_the_final_evaluation_and_draws_the_paths(antmaze, tmp_p
 
 def test_compare_groups_runs_by_integration_and_summarises_the_last_evaluations(tmp_path):
     from mocapkit.plots.compare import format_summary, read_curve, summary
-    from mocapkit.train.run_dir import RunDir
 
     runs = []
     for integration, seed, returns in (("options", 0, [-9, -8, -6, -5]),
