@@ -25,8 +25,8 @@ from mocapkit.sources.subsets import subset_names
 
 @command(writes=True, reads=True)
 def convert(
-    sources: list[Path] = typer.Argument(..., help="AMC / AMASS .npz / dm_control .h5 files or "
-                                                   "folders (recursed)."),
+    sources: list[Path] = typer.Argument(..., help="AMC / AMASS .npz / dm_control .h5 / "
+                                                   "DeepMimic .txt files or folders (recursed)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output dataset directory."),
     format: str = typer.Option("both", "--format", help="Shard format: h5, mcap or both."),
     dt: float = typer.Option(0.03, "--dt", help="Output frame step in seconds; a whole "
@@ -39,6 +39,8 @@ def convert(
     source_fps: float = typer.Option(120.0, "--source-fps", help="AMC frame rate in Hz."),
     canonicalize: bool = typer.Option(False, "--canonicalize", help="Start every clip at the "
                                       "origin facing +x (default: keep position and heading)."),
+    loop_seconds: float = typer.Option(20.0, "--loop-seconds", help="DeepMimic cycles "
+                                       "(\"Loop\": \"wrap\") are tiled to this many seconds."),
     workers: int = typer.Option(1, "--workers", "-j", min=1, help="Conversion processes."),
     partition: str = typer.Option(None, "--partition", help="Convert only the K-th of N slices "
                                   "of the inputs (K/N, 1-based); join with `mocapkit merge`."),
@@ -47,13 +49,15 @@ def convert(
     shard_mb: float = typer.Option(256.0, "--shard-mb", help="Shard size target in MB "
                                    "(uncompressed training arrays; clips are never split)."),
 ) -> None:
-    """Convert motion capture (CMU ASF/AMC, AMASS SMPL-H/SMPL-X .npz, dm_control .h5) to the
-    V2020 humanoid: HDF5 + MCAP shards with a manifest.
+    """Convert motion capture (CMU ASF/AMC, AMASS SMPL-H/SMPL-X .npz, dm_control .h5,
+    DeepMimic motion .txt) to the V2020 humanoid: HDF5 + MCAP shards with a manifest.
 
     Re-running on an existing output converts only what changed. Exit 0 when every input
     converted, 1 when some were rejected (named in the summary), 2 for usage errors.
 
     Example: mocapkit convert ~/data/cmu --subset cmu_locomotion_small --out data/v2020 -j 2
+
+    Example: mocapkit convert deepmimic/humanoid3d_walk.txt deepmimic/walker --out data/dm
     """
     from mocapkit.pipelines.convert import ConvertConfig, parse_partition, run_convert
     from mocapkit.shards.writer import parse_formats
@@ -62,8 +66,8 @@ def convert(
         sources=[str(s) for s in sources], out=str(out), formats=parse_formats(format), dt=dt,
         source_fps=source_fps, asf=str(asf) if asf else None, subset=subset,
         exclude=str(exclude) if exclude else None, canonicalize=canonicalize,
-        workers=workers, partition=parse_partition(partition), strict=strict,
-        shard_bytes=int(shard_mb * 1e6))
+        loop_seconds=loop_seconds, workers=workers, partition=parse_partition(partition),
+        strict=strict, shard_bytes=int(shard_mb * 1e6))
     if source_fps <= 0:
         raise UsageError("--source-fps must be positive")
     with progress_bar("converting", "files") as progress:
@@ -89,7 +93,7 @@ def print_summary(result) -> None:
             ("frames with clipped joints", "clipped_frames", np.sum),
             ("max ground penetration (cm)", "max_penetration_cm", np.max),
             ("mean foot skate (cm/s)", "foot_skate_cm_per_s", np.mean),
-            ("mean keypoint error (cm, AMASS)", "keypoint_error_cm", np.mean)):
+            ("mean keypoint error (cm, AMASS, DeepMimic)", "keypoint_error_cm", np.mean)):
         values = [r[key] for r in result.reports.values() if key in r]
         if values:
             table.add_row(label, f"{reduce(values):.4g}")

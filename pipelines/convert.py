@@ -33,12 +33,14 @@ from mocapkit.kinematics.resample import check_dt
 from mocapkit.outputs import writes
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import DEFAULT_SHARD_BYTES, FORMATS, DatasetWriter, is_dataset
-from mocapkit.sources import ids
+from mocapkit.sources import deepmimic, ids
 from mocapkit.sources.amass import amass_clip_id, is_shape_file
+from mocapkit.sources.deepmimic import DEFAULT_LOOP_SECONDS
 
 AMC_SUFFIXES = (".amc", ".amc.gz")
 AMASS_SUFFIXES = (".npz",)
 H5_SUFFIXES = (".h5", ".hdf5")
+DEEPMIMIC_SUFFIXES = (".txt",)  # and the content parses as JSON with a "Frames" key
 
 
 @dataclass
@@ -54,6 +56,7 @@ class ConvertConfig:
     subset: str | None = None
     exclude: str | None = None
     canonicalize: bool = False
+    loop_seconds: float = DEFAULT_LOOP_SECONDS  # DeepMimic cycles are tiled to this length
     workers: int = 1
     partition: tuple[int, int] = (1, 1)
     strict: bool = False
@@ -61,7 +64,7 @@ class ConvertConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, dt=above(0.0), source_fps=above(0.0), workers=at_least(1),
-                     shard_bytes=at_least(1))
+                     shard_bytes=at_least(1), loop_seconds=above(0.0))
 
     def clip_settings(self) -> dict:
         """The settings that change a converted clip (part of its cache key)."""
@@ -92,7 +95,7 @@ class SourceFile:
 
     path: Path
     root: Path
-    format: str  # "amc" | "amass" | "h5"
+    format: str  # "amc" | "amass" | "h5" | "deepmimic"
 
     @property
     def relative(self) -> str:
@@ -114,6 +117,8 @@ class SourceFile:
             return ids.amc_clip_id(self.path)
         if self.format == "amass":
             return amass_clip_id(self.path, self.root)
+        if self.format == "deepmimic":
+            return deepmimic.clip_id(self.path)
         return None
 
 
@@ -152,6 +157,8 @@ def source_format(path: Path) -> str | None:
         return "amass"
     if name.endswith(H5_SUFFIXES):
         return "h5"
+    if name.endswith(DEEPMIMIC_SUFFIXES) and deepmimic.is_deepmimic_file(path):
+        return "deepmimic"
     return None
 
 
@@ -180,7 +187,7 @@ def discover(sources: Sequence[str | Path], exclude: Path | None = None
             fmt = source_format(root)
             if fmt is None:
                 rejected.append(Rejection(str(item), "not a motion file (.amc, .amc.gz, .npz, "
-                                                     ".h5)"))
+                                                     ".h5, DeepMimic .txt)"))
             else:
                 found.setdefault(root, SourceFile(root, root, fmt))
         elif root.is_dir():
@@ -214,10 +221,13 @@ def partition(files: Sequence[SourceFile], part: tuple[int, int]) -> list[Source
 
 # -- one file -----------------------------------------------------------------------------------
 def cache_key(source: SourceFile, config: ConvertConfig, skeleton: Path | None) -> str:
+    settings = config.clip_settings()
+    if source.format == "deepmimic":  # only DeepMimic cycles depend on it
+        settings["loop_seconds"] = config.loop_seconds
     return sha256_json({
         "source": source.sha256,
         "skeleton": sha256_file(skeleton) if skeleton else None,
-        "settings": config.clip_settings(),
+        "settings": settings,
     })
 
 
@@ -241,6 +251,11 @@ def convert_file(source: SourceFile, config: ConvertConfig) -> list[Clip]:
         motion = load_cmu(source.path, Path(config.asf) if config.asf else None,
                           config.source_fps)
         retargeted = retarget_cmu(motion, config.dt)
+    elif source.format == "deepmimic":
+        from mocapkit.retarget.deepmimic import retarget_deepmimic
+
+        motion = deepmimic.load_deepmimic(source.path)
+        retargeted = retarget_deepmimic(motion, config.dt, config.loop_seconds)
     else:
         from mocapkit.retarget.amass import retarget_amass
         from mocapkit.sources.amass import load_amass

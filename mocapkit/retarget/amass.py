@@ -1,5 +1,8 @@
 """AMASS (SMPL+H / SMPL-X body) -> V2020 hinge angles, by per-body orientation matching.
 
+The solver (`retarget_local_rotations`) drives V2020 from any `smpl.Skeleton` in SMPL's 22-joint
+layout: the mean-shape SMPL skeleton here, the DeepMimic humanoid in `retarget.deepmimic`.
+
 Pipeline (vectorised over frames; the Python loops run over joints and bodies only):
 
 1. Resample first: the 22 SMPL local rotations are slerped and ``trans`` is lerped to the
@@ -218,15 +221,16 @@ def _twist_to_axis(bone: np.ndarray, axis: np.ndarray, target: np.ndarray) -> np
 
 
 def _aligned_targets(bodies: tuple[_Body, ...], index: dict[str, int],
-                     soles: dict[str, np.ndarray]) -> dict[int, np.ndarray]:
+                     soles: dict[str, np.ndarray], skeleton: smpl.Skeleton
+                     ) -> dict[int, np.ndarray]:
     """World orientations (root = identity) of the aligned rest pose for the bodies whose
-    hinges it sets (all other hinges stay 0). ``soles``: foot body -> heel-to-toe direction of
-    its sole geoms in the body frame."""
+    hinges it sets (all other hinges stay 0), from ``skeleton``'s zero pose. ``soles``: foot
+    body -> heel-to-toe direction of its sole geoms in the body frame."""
     rest = [quat.IDENTITY]
     for body in bodies[1:]:
         rest.append(quat.multiply(rest[body.parent], body.rest_quat))
     rest = np.array(rest)
-    zero_pose = smpl.zero_pose_positions()
+    zero_pose = skeleton.zero_pose_positions()
 
     def smpl_bone(joint: str) -> np.ndarray:
         """Zero-pose direction of the bone ending at ``joint``."""
@@ -242,7 +246,7 @@ def _aligned_targets(bodies: tuple[_Body, ...], index: dict[str, int],
         # (upper body, lower body, end body, SMPL joints ending the two bones, hinge axis target)
         for upper, lower, end, middle_joint, end_joint, hinge_target in (
                 ("femur", "tibia", "foot", "knee", "ankle", quat.AXES[0]),
-                ("humerus", "radius", "wrist", "elbow", "wrist", quat.AXES[1])):
+                ("humerus", "radius", "wrist", "elbow", "wrist", skeleton.elbow_axis)):
             u, m = index[v + upper], index[v + lower]
             upper_bone, lower_bone = smpl_bone(f"{s}_{middle_joint}"), smpl_bone(f"{s}_{end_joint}")
             swung = quat.multiply(quat.swing(v2020_bone(v + lower, rest[u]), upper_bone), rest[u])
@@ -280,8 +284,9 @@ def _soles(model, bodies: tuple[_Body, ...], index: dict[str, int]) -> dict[str,
     return soles
 
 
-@functools.lru_cache(maxsize=1)
-def _chain() -> _Chain:
+@functools.lru_cache(maxsize=4)
+def _chain(skeleton: smpl.Skeleton = smpl.MEAN_SHAPE) -> _Chain:
+    """The V2020 tree and its alignment to ``skeleton``'s zero pose (cached per skeleton)."""
     model, model_index = v2020.shared_model()
     joint_of = {int(j): k for k, j in enumerate(model_index.joint_ids)}
     root_id = model_index.root_body
@@ -308,7 +313,7 @@ def _chain() -> _Chain:
             bodies[index[hinge_body]], bone=_unit(bodies[index[child]].offset))
     bodies = tuple(bodies)
     drivers = {index[m.body]: m for m in BODY_MAP}
-    targets = _aligned_targets(bodies, index, _soles(model, bodies, index))
+    targets = _aligned_targets(bodies, index, _soles(model, bodies, index), skeleton)
     aligned_hinges, achieved, _ = _solve(bodies, quat.IDENTITY[:, None],
                                          {b: t[:, None] for b, t in targets.items()},
                                          _local_maps(bodies, {b: quat.IDENTITY for b in targets}))
@@ -328,18 +333,18 @@ def _chain() -> _Chain:
                   to_local=_local_maps(bodies, {b: aligned[b] for b in drivers}),
                   aligned_hinges=aligned_hinges[:, 0],
                   hip_centre=hip_centre,
-                  leg_scale=float(leg / smpl.LEG_LENGTH))
+                  leg_scale=float(leg / skeleton.leg_length))
 
 
-def aligned_rest_hinges() -> np.ndarray:
-    """(56,) radians: the V2020 hinges of the aligned rest pose (what the SMPL zero pose maps to;
-    nonzero only for femur, tibia, foot, humerus, radius and wrist hinges)."""
-    return _chain().aligned_hinges.copy()
+def aligned_rest_hinges(skeleton: smpl.Skeleton = smpl.MEAN_SHAPE) -> np.ndarray:
+    """(56,) radians: the V2020 hinges of the aligned rest pose (what ``skeleton``'s zero pose
+    maps to; nonzero only for femur, tibia, foot, humerus, radius and wrist hinges)."""
+    return _chain(skeleton).aligned_hinges.copy()
 
 
-def leg_scale() -> float:
-    """V2020 leg length / SMPL mean-shape leg length (hip->knee->ankle), ~1.26."""
-    return _chain().leg_scale
+def leg_scale(skeleton: smpl.Skeleton = smpl.MEAN_SHAPE) -> float:
+    """V2020 leg length / the skeleton's leg length (hip->knee->ankle); SMPL mean shape ~1.26."""
+    return _chain(skeleton).leg_scale
 
 
 def _resampled_local_rotations(motion: AmassMotion, fps: float, times: np.ndarray
@@ -360,38 +365,46 @@ def _resampled_local_rotations(motion: AmassMotion, fps: float, times: np.ndarra
     return local, lerp(motion.trans, fps, times).T
 
 
-def _keypoint_error_cm(chain: _Chain, root_position: np.ndarray,
-                       orientations: dict[int, np.ndarray], smpl_orientations: np.ndarray,
+def _keypoint_error_cm(chain: _Chain, skeleton: smpl.Skeleton, root_position: np.ndarray,
+                       orientations: dict[int, np.ndarray], source_orientations: np.ndarray,
                        pelvis: np.ndarray, frames: np.ndarray) -> float:
-    """Mean distance (cm) of wrists, ankles and head, V2020 vs the SMPL skeleton scaled by
+    """Mean distance (cm) of wrists, ankles and head, V2020 vs the source skeleton scaled by
     ``leg_scale``, each relative to its hip centre, over the given frames."""
     bodies = [chain.index[name] for name in ("lfemur", "rfemur") + tuple(b for b, _ in KEYPOINTS)]
     v2020_points = _positions(chain.bodies, root_position[:, frames],
                               {b: o[:, frames] for b, o in orientations.items()}, bodies)
     v2020_points = v2020_points[:, 2:] - v2020_points[:, :2].mean(axis=1, keepdims=True)
-    smpl_points = smpl.joint_positions(smpl_orientations[:, :, frames], pelvis[:, frames])
-    hips = smpl_points[:, [smpl.joint_index("L_hip"), smpl.joint_index("R_hip")]]
+    source_points = skeleton.joint_positions(source_orientations[:, :, frames], pelvis[:, frames])
+    hips = source_points[:, [smpl.joint_index("L_hip"), smpl.joint_index("R_hip")]]
     hips = hips.mean(axis=1, keepdims=True)
-    smpl_points = smpl_points[:, [smpl.joint_index(j) for _, j in KEYPOINTS]] - hips
-    error = np.linalg.norm(v2020_points - chain.leg_scale * smpl_points, axis=0)
+    source_points = source_points[:, [smpl.joint_index(j) for _, j in KEYPOINTS]] - hips
+    error = np.linalg.norm(v2020_points - chain.leg_scale * source_points, axis=0)
     return float(100.0 * error.mean())
 
 
 def retarget_amass(source: SourceMotion, dt: float) -> Retargeted:
     """V2020 qpos (T, 63) at t_k = k * dt of an AMASS clip (`load_amass`), hinges clipped to the
     V2020 ranges, heading and world position kept (positions scaled by `leg_scale`), not yet
-    placed on the ground.
-
-    ``report``: ``keypoint_error_cm`` (mean distance of wrists, ankles and head between the
-    V2020 clip and the mean-shape SMPL skeleton scaled by `leg_scale`, both relative to their
-    hip centre; on at most `KEYPOINT_FRAMES` evenly spaced frames), ``clipped_fraction`` (share
-    of hinge values clipped) and ``max_clip_deg`` (largest clipping).
-    """
+    placed on the ground (`retarget_local_rotations` gives the ``report``)."""
     dt = check_dt(dt)
     motion: AmassMotion = source.data
-    chain = _chain()
     times = output_times(source.num_frames, source.fps, dt)
     local, trans = _resampled_local_rotations(motion, source.fps, times)
+    return retarget_local_rotations(local, trans, smpl.MEAN_SHAPE)
+
+
+def retarget_local_rotations(local: np.ndarray, trans: np.ndarray,
+                             skeleton: smpl.Skeleton) -> Retargeted:
+    """V2020 qpos (T, 63) from a ``skeleton``'s motion at the output times: ``local`` (4, 22, T)
+    wxyz local rotations in `smpl.JOINT_NAMES` order (joint 0: the root orientation in the
+    Z-up world), ``trans`` (3, T) m (pelvis_world = trans + J0).
+
+    ``report``: ``keypoint_error_cm`` (mean distance of wrists, ankles and head between the
+    V2020 clip and the source skeleton scaled by `leg_scale`, both relative to their hip
+    centre; on at most `KEYPOINT_FRAMES` evenly spaced frames), ``clipped_fraction`` (share
+    of hinge values clipped) and ``max_clip_deg`` (largest clipping).
+    """
+    chain = _chain(skeleton)
     orientations = smpl.global_orientations(local)
 
     drivers = {}
@@ -406,17 +419,18 @@ def retarget_amass(source: SourceMotion, dt: float) -> Retargeted:
     hinges, body_orientations, clip_excess = _solve(chain.bodies, root, drivers, chain.to_local)
     clipped = clip_excess > CLIP_TOLERANCE
 
-    pelvis = trans + smpl.PELVIS_J0[:, None]
-    smpl_hips = pelvis + quat.rotate(root, smpl.HIP_CENTRE)
-    root_position = chain.leg_scale * smpl_hips - quat.rotate(root, chain.hip_centre)
+    pelvis = trans + skeleton.pelvis_j0[:, None]
+    source_hips = pelvis + quat.rotate(root, skeleton.hip_centre)
+    root_position = chain.leg_scale * source_hips - quat.rotate(root, chain.hip_centre)
     qpos = np.ascontiguousarray(np.concatenate([root_position, root, hinges]).T)
 
-    num_frames = len(times)
+    num_frames = qpos.shape[0]
     frames = np.linspace(0, num_frames - 1, min(num_frames, KEYPOINT_FRAMES))
     frames = np.unique(frames.round().astype(np.int64))
     report = {
-        "keypoint_error_cm": _keypoint_error_cm(chain, root_position, body_orientations,
-                                                orientations, pelvis, frames),
+        "keypoint_error_cm": _keypoint_error_cm(chain, skeleton, root_position,
+                                                body_orientations, orientations, pelvis,
+                                                frames),
         "clipped_fraction": float(clipped.mean()),
         "max_clip_deg": float(np.degrees(clip_excess.max())),
     }

@@ -15,6 +15,8 @@ orientation; the real AMASS sample's pelvis markers confirm it, see tests/test_a
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from mocapkit.kinematics import quaternions as quat
@@ -50,26 +52,67 @@ def joint_index(name: str) -> int:
     return JOINT_NAMES.index(name)
 
 
-def _leg_length() -> float:
-    lengths = [np.linalg.norm(MEAN_SHAPE_OFFSETS[joint_index(f"{side}_knee")])
-               + np.linalg.norm(MEAN_SHAPE_OFFSETS[joint_index(f"{side}_ankle")])
-               for side in "LR"]
-    return float(np.mean(lengths))
+@dataclass(frozen=True, eq=False)
+class Skeleton:
+    """A source skeleton in SMPL's 22-joint layout (`JOINT_NAMES`, `PARENTS`), which the
+    orientation-matching retargeter (`retarget.amass`) drives V2020 from.
+
+    ``offsets`` (22, 3) m, body-model frame (x = left, y = up, z = forward; every joint frame
+    equals it at the zero pose): each joint's offset from its parent at the zero pose.
+    ``pelvis_j0`` (3,) m: the pelvis joint in the body-model frame (pelvis_world = trans + J0,
+    not rotated by the root). ``elbow_axis`` (3,) unit: the elbow flexion axis at the zero pose
+    (SMPL's T-pose: vertical y; an arms-down skeleton: lateral x).
+    """
+
+    name: str
+    offsets: np.ndarray
+    pelvis_j0: np.ndarray
+    elbow_axis: np.ndarray
+
+    @property
+    def leg_length(self) -> float:
+        """Hip->knee + knee->ankle length (m), mean of both legs."""
+        return float(np.mean([np.linalg.norm(self.offsets[joint_index(f"{side}_knee")])
+                              + np.linalg.norm(self.offsets[joint_index(f"{side}_ankle")])
+                              for side in "LR"]))
+
+    @property
+    def hip_centre(self) -> np.ndarray:
+        """Midpoint of the hip joints in the pelvis frame (m)."""
+        return 0.5 * (self.offsets[joint_index("L_hip")] + self.offsets[joint_index("R_hip")])
+
+    def zero_pose_positions(self) -> np.ndarray:
+        """(22, 3) joint positions (m) of the zero pose, pelvis at the origin, body-model
+        frame."""
+        positions = np.zeros((NUM_JOINTS, 3))
+        for joint in range(1, NUM_JOINTS):
+            positions[joint] = positions[PARENTS[joint]] + self.offsets[joint]
+        return positions
+
+    def joint_positions(self, orientations: np.ndarray, pelvis_positions: np.ndarray
+                        ) -> np.ndarray:
+        """World joint positions (3, 22, T) m from world orientations (4, 22, T) and pelvis
+        positions (3, T)."""
+        positions = np.empty((3,) + orientations.shape[1:])
+        positions[:, 0] = pelvis_positions
+        for joint in range(1, NUM_JOINTS):
+            parent = PARENTS[joint]
+            positions[:, joint] = positions[:, parent] + quat.rotate(orientations[:, parent],
+                                                                     self.offsets[joint])
+        return positions
 
 
-LEG_LENGTH = _leg_length()
+MEAN_SHAPE = Skeleton("smpl_mean_shape", MEAN_SHAPE_OFFSETS, PELVIS_J0, quat.AXES[1])
+"""The mean-shape SMPL skeleton that AMASS clips are replayed on."""
+LEG_LENGTH = MEAN_SHAPE.leg_length
 """Mean-shape hip->knee + knee->ankle length (m), mean of both legs (~0.78)."""
-HIP_CENTRE = 0.5 * (MEAN_SHAPE_OFFSETS[joint_index("L_hip")]
-                    + MEAN_SHAPE_OFFSETS[joint_index("R_hip")])
-"""Midpoint of the hip joints in the pelvis frame (m)."""
+HIP_CENTRE = MEAN_SHAPE.hip_centre
+"""Midpoint of the mean-shape hip joints in the pelvis frame (m)."""
 
 
 def zero_pose_positions() -> np.ndarray:
-    """(22, 3) joint positions (m) of the zero pose, pelvis at the origin, body-model frame."""
-    positions = np.zeros((NUM_JOINTS, 3))
-    for joint in range(1, NUM_JOINTS):
-        positions[joint] = positions[PARENTS[joint]] + MEAN_SHAPE_OFFSETS[joint]
-    return positions
+    """(22, 3) joint positions (m) of the mean-shape zero pose (`Skeleton.zero_pose_positions`)."""
+    return MEAN_SHAPE.zero_pose_positions()
 
 
 def global_orientations(local_rotations: np.ndarray) -> np.ndarray:
@@ -84,12 +127,6 @@ def global_orientations(local_rotations: np.ndarray) -> np.ndarray:
 
 
 def joint_positions(orientations: np.ndarray, pelvis_positions: np.ndarray) -> np.ndarray:
-    """World joint positions (3, 22, T) m from world orientations (4, 22, T) and pelvis
-    positions (3, T) (trans + J0 for AMASS)."""
-    positions = np.empty((3,) + orientations.shape[1:])
-    positions[:, 0] = pelvis_positions
-    for joint in range(1, NUM_JOINTS):
-        parent = PARENTS[joint]
-        positions[:, joint] = positions[:, parent] + quat.rotate(orientations[:, parent],
-                                                                 MEAN_SHAPE_OFFSETS[joint])
-    return positions
+    """World joint positions (3, 22, T) m of the mean-shape skeleton (`Skeleton.joint_positions`;
+    pelvis positions: trans + J0 for AMASS)."""
+    return MEAN_SHAPE.joint_positions(orientations, pelvis_positions)
