@@ -29,13 +29,17 @@ def train_lowlevel(
     latents: Path = typer.Option(None, "--latents", help="Its latent dataset (from `mocapkit "
                                  "encode`); must encode --data. Optional with --policy comic."),
     out: Path = OUT, resume: Path = RESUME,
-    steps: int = typer.Option(None, "--steps", min=1, help="V-MPO updates in total."),
+    steps: int = typer.Option(None, "--steps", min=1, help="Optimizer updates in total (V-MPO "
+                              "updates; PPO minibatch steps, epochs x minibatches per "
+                              "iteration)."),
     envs: int = typer.Option(None, "--envs", min=1,
                              help="Environments per process = trajectories per update and "
                                   "process (paper: 160 in total)."),
     unroll: int = typer.Option(None, "--unroll", min=1, help="Steps per trajectory and update "
                                "(paper: 32)."),
     lr: float = LR, seed: int = SEED, device: str = DEVICE,
+    val_clips: str = typer.Option(None, "--val-clips", help="Clips held out of training, "
+                                  "comma-separated IDs: evaluated apart (heldout_* figures)."),
     hidden: int = typer.Option(None, "--hidden", min=1, help="Units per hidden layer "
                                "(paper: 1024)."),
     layers: int = typer.Option(None, "--layers", min=1, help="Hidden layers (paper: 4)."),
@@ -53,6 +57,19 @@ def train_lowlevel(
                                    "evaluations from clip starts logged to log.csv (0: at the "
                                    "end only)."),
     keep_checkpoints: int = KEEP_CHECKPOINTS, threads: int = THREADS,
+    preset: str = typer.Option(None, "--preset", help="Defaults to start from: paper (V-MPO, "
+                               "the paper's public config) or cpu (PPO that learns on a CPU; "
+                               "see README); flags given override them, --resume keeps the "
+                               "run's. Without it: mocapkit's V-MPO defaults."),
+    termination_threshold: float = typer.Option(None, "--termination-threshold", min=0.0,
+                                                help="Tracking error (m / rad) that ends an "
+                                                     "episode (paper: 0.3)."),
+    init_std: float = typer.Option(None, "--init-std", min=0.0, help="Initial action "
+                                   "standard deviation (V-MPO: 0.3, cpu preset: 0.1)."),
+    epsilon_alpha_mu: float = typer.Option(None, "--kl-mean-bound", min=0.0, help="V-MPO: "
+                                           "bound on the mean part of KL(pi_old || pi)."),
+    epsilon_alpha_sigma: float = typer.Option(None, "--kl-std-bound", min=0.0, help="V-MPO: "
+                                              "bound on the std part of KL(pi_old || pi)."),
 ) -> None:
     """Train the low-level tracking policy with V-MPO on the batched V2020 tracking env.
 
@@ -65,19 +82,36 @@ def train_lowlevel(
     (zero_action_*). The trained policy loads with ``mocapkit.runs.load_run(RUN)``.
 
     Example: mocapkit train lowlevel --data data/v2020 --latents data/latents --out runs/lowlevel
+
+    Example: mocapkit train lowlevel --preset cpu --data data/dm --latents data/dm_latents --out
+    runs/lowlevel_cpu
     """
+    from mocapkit.errors import UsageError
     from mocapkit.pipelines.lowlevel import train_lowlevel_stage
-    from mocapkit.rl.lowlevel import LowLevelTrainConfig
+    from mocapkit.rl.lowlevel import LowLevelTrainConfig, lowlevel_preset
     from mocapkit.train.config import replace_config
     from mocapkit.train.run_dir import RunDir
 
     run, resumed = resolve_run(out, resume)
-    base = RunDir(run).read_config(LowLevelTrainConfig) if resumed else LowLevelTrainConfig()
+    if resumed:
+        base = RunDir(run).read_config(LowLevelTrainConfig)
+        if preset is not None and preset != base.preset:
+            raise UsageError(f"--preset {preset}: {run} was started from --preset "
+                             f"{base.preset} (--resume keeps the run's settings)")
+    else:
+        base = lowlevel_preset(preset) if preset else LowLevelTrainConfig()
+    ppo = base.algorithm == "ppo"
     config = replace_config(
-        base, steps=steps, batch_size=envs, lr=lr, seed=seed, device=device, hidden=hidden,
+        base, steps=steps, batch_size=envs, lr=lr, seed=seed, device=device,
+        val_clips=val_clips, hidden=hidden,
         layers=layers, policy=policy, latent_offset=latent_offset, time_limit=time_limit,
         checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
         keep_checkpoints=keep_checkpoints, threads=threads,
-        **{"vmpo.unroll": unroll, "vmpo.target_update_period": target_update_period})
+        termination_threshold=termination_threshold,
+        **{"ppo.unroll" if ppo else "vmpo.unroll": unroll,
+           "ppo.init_std" if ppo else "vmpo.init_std": init_std,
+           "vmpo.target_update_period": target_update_period,
+           "vmpo.epsilon_alpha_mu": epsilon_alpha_mu,
+           "vmpo.epsilon_alpha_sigma": epsilon_alpha_sigma})
     run_trainer(lambda ctx: train_lowlevel_stage(data, latents, run, config, resume=resumed,
                                                  ctx=ctx), run, config.device)

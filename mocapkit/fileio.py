@@ -8,7 +8,7 @@ import hashlib
 import json
 import os
 import re
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -56,23 +56,40 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     half-written file. Directories: `mocapkit.outputs.make_staging_dir`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    plain_permissions(tmp)  # mkstemp's are 0600: others on a shared machine could not read
-    try:
+    tmp = None
+    try:  # created inside the try: an interrupt at any point leaves no temporary file behind
+        tmp = create_temporary(path, directory=False)
         yield tmp
         os.replace(tmp, path)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         raise
 
 
-def plain_permissions(path: Path) -> None:
-    """Give ``path`` the permissions a plain ``open`` / ``mkdir`` gives under the umask."""
-    umask = os.umask(0)
-    os.umask(umask)
-    path.chmod((0o777 if path.is_dir() else 0o666) & ~umask)
+def temporary_name(path: Path) -> Path:
+    """A fresh hidden sibling name ``.<name>.<random>.tmp`` of ``path`` (not created)."""
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+
+
+def create_temporary(path: Path, directory: bool, registry: set[Path] | None = None) -> Path:
+    """Create a new empty file or folder `temporary_name` beside ``path`` with the permissions a
+    plain ``open`` / ``mkdir`` gives under the umask. The name joins ``registry`` (of what to
+    clean up at exit) *before* it is created, so that an interrupt at any point can never leave
+    an unregistered one behind."""
+    while True:
+        tmp = temporary_name(path)
+        if registry is not None:
+            registry.add(tmp)
+        try:
+            if directory:
+                os.mkdir(tmp, 0o777)
+            else:
+                os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+            return tmp
+        except FileExistsError:  # another one's: never ours to clean up
+            if registry is not None:
+                registry.discard(tmp)
 
 
 _NUMBER_LIST = re.compile(r"\[\s+((?:-?[0-9.eE+-]+|null|true|false)(?:,\s+(?:-?[0-9.eE+-]+|null|"

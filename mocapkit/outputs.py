@@ -31,14 +31,13 @@ import os
 import shutil
 import socket
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
 from mocapkit.errors import UsageError
-from mocapkit.fileio import plain_permissions
+from mocapkit.fileio import create_temporary
 
 F = TypeVar("F", bound=Callable)
 
@@ -272,10 +271,8 @@ def make_staging_dir(output: str | Path) -> Path:
     permissions a plain ``mkdir`` gives and an owner file; deleted by `cleanup_for_exit`."""
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent))
-    plain_permissions(staging)
+    staging = create_temporary(output, directory=True, registry=_staging)  # registered first
     _write_owner(staging)
-    _staging.add(staging)
     return staging
 
 

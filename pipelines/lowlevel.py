@@ -56,5 +56,29 @@ def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, ou
         record.update(provenance_of_latents(latent_set))
     config = dataclasses.replace(config, data=str(data_path),
                                  latents=None if latents_path is None else str(latents_path))
-    return train(fit_lowlevel, config, LowLevelData(clips, clip_latents, record), out,
-                 resume=resume, ctx=ctx)
+    held_out = _val_clip_ids(config.val_clips, [clip.clip_id for clip in clips])
+    keep = [clip.clip_id not in held_out for clip in clips]
+
+    def part(items, wanted: bool):
+        return None if items is None else [x for x, k in zip(items, keep) if k == wanted]
+
+    data = LowLevelData(part(clips, True), part(clip_latents, True), record,
+                        val_clips=part(clips, False), val_latents=part(clip_latents, False))
+    return train(fit_lowlevel, config, data, out, resume=resume, ctx=ctx)
+
+
+def _val_clip_ids(spec: str | None, clip_ids: list[str]) -> set[str]:
+    """The clip ids of ``--val-clips`` (comma-separated whole clips), all in ``clip_ids`` and
+    leaving at least one clip to train on."""
+    if not spec:
+        return set()
+    wanted = {item.strip() for item in spec.split(",") if item.strip()}
+    ranged = sorted(item for item in wanted if ":" in item)
+    if ranged:
+        raise UsageError(f"--val-clips {ranged[0]}: train lowlevel holds out whole clips (ID)")
+    unknown = sorted(wanted - set(clip_ids))
+    if unknown:
+        raise UsageError(f"--val-clips: no clip {unknown[0]} in --data")
+    if wanted >= set(clip_ids):
+        raise UsageError("--val-clips holds out every clip: nothing is left to train on")
+    return wanted

@@ -251,6 +251,7 @@ class TrackingEnv:
           terminated: (N,) bool, failure (no bootstrap).
           truncated: (N,) bool, clip end or time limit (bootstrap from the final observation).
           info: ``reward_terms`` (N, 5) in `reward_terms` order, ``tracking_error`` (N,),
+            ``mpjpe`` (N,) m (mean distance of the 31 tracked bodies from the reference's),
             ``final_observation`` (dict like obs: the observation before any reset),
             ``clip_end`` (N,) bool, ``diverged`` (N,) bool, ``episode_return`` and
             ``episode_length`` (N,) of the episodes that just ended (0 elsewhere), ``clip_index``
@@ -287,9 +288,12 @@ class TrackingEnv:
         done = terminated | truncated
 
         final_observation = self._observe(state, walker)
+        body_error = (walker["body_positions"] - reference["body_positions"]).reshape(
+            self.num_envs, -1, 3)
         info = {
             "reward_terms": terms,
             "tracking_error": error,
+            "mpjpe": np.linalg.norm(body_error, axis=-1).mean(axis=-1),
             "final_observation": final_observation,
             "clip_end": clip_end,
             "diverged": diverged,

@@ -16,6 +16,7 @@ same with zero actions (`rollout.evaluate_from_clip_starts`).
 
 from __future__ import annotations
 
+import dataclasses
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mocapkit.checks import above, at_least, check_fields, optional
+from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.clip import Clip
 from mocapkit.envs.rewards import REWARD_TERMS
 from mocapkit.envs.tracking import (
@@ -36,15 +37,22 @@ from mocapkit.envs.tracking import (
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 from mocapkit.rl.networks import ComicPolicy, LatentPolicy, ObservationLayout, ValueNetwork
-from mocapkit.rl.rollout import RolloutCollector, evaluate_from_clip_starts
+from mocapkit.rl.ppo import PPOConfig
+from mocapkit.rl.rollout import RolloutCollector, evaluate_from_clip_starts, evaluate_tracking
+from mocapkit.rl.tracking_ppo import (
+    TrackingPPOCollector,
+    TrackingPPOLearner,
+    pretrain_on_references,
+)
 from mocapkit.rl.vmpo import VMPOConfig, VMPOLearner, update
-from mocapkit.train.config import TrainConfig
+from mocapkit.train.config import TrainConfig, replace_config
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.loop import LoopResult, train_loop
 from mocapkit.train.run_dir import RunDir
-from mocapkit.train.sampling import stream_seed
+from mocapkit.train.sampling import callable_batches, stream_seed
 
 POLICIES = ("vmpo-latent", "comic")
+ALGORITHMS = ("vmpo", "ppo")
 COMIC_REFERENCE_OBSERVATIONS: tuple[str, ...] = (
     "reference_rel_joints", "reference_rel_bodies_pos_local", "reference_rel_root_quat",
     "reference_rel_root_pos_local",
@@ -52,6 +60,8 @@ COMIC_REFERENCE_OBSERVATIONS: tuple[str, ...] = (
 """What the CoMic-style encoder sees of the next 5 reference frames (besides proprioception)."""
 ENV_STREAM = 2
 """`stream_seed` key of the environments' episode starts."""
+BC_STREAM = 4
+"""`stream_seed` key of the reference pretraining's minibatches."""
 
 
 @dataclass
@@ -59,9 +69,10 @@ class LowLevelTrainConfig(TrainConfig):
     """`train lowlevel` (paper App. C: V-MPO, 4 x 1024 D2RL MLPs, lr 1e-4, 160 trajectories x
     32 steps per update, ~10B samples).
 
-    steps: V-MPO updates. batch_size: environments per process = trajectories per update and
-    process (log.csv's samples_per_s counts environment steps: batch_size x unroll per update
-    and process). val_clips and num_workers are not used.
+    steps: V-MPO updates (PPO: minibatch steps). batch_size: environments per process =
+    trajectories per update and process (log.csv's samples_per_s counts environment steps).
+    val_clips: comma-separated clip ids held out of training and evaluated apart (``heldout_*``
+    figures). num_workers is not used.
     """
 
     steps: int = 2_000_000  # x 160 x 32 samples = the paper's ~10B
@@ -77,10 +88,19 @@ class LowLevelTrainConfig(TrainConfig):
     time_limit: float | None = None  # seconds; None: episodes end at failure or clip end
     min_steps: int = 10  # shortest possible episode (starts leave room for it)
     comic_latent_dim: int = 60  # comic policy: size of the encoder's latent
-    eval_envs: int = 64  # humanoids stepped at once by the evaluation from clip starts
+    eval_envs: int = 64  # humanoids stepped at once by the evaluations
+    eval_episodes: int = 32  # tracking evaluation: episodes on the training clips
+    eval_seconds: float = 10.0  # tracking evaluation: seconds per episode (or to a clip's end)
     data: str | None = None  # the motion dataset (absolute path; `--resume` reads it)
     latents: str | None = None  # the latent dataset (absolute path)
     vmpo: VMPOConfig = field(default_factory=VMPOConfig)
+    algorithm: str = "vmpo"  # vmpo (the paper's) | ppo (`tracking_ppo`, the cpu preset's)
+    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(
+        unroll=32, epochs=5, minibatches=4, gamma=0.95, reward_scale=1.0, init_std=0.1))
+    residual_actions: bool = True  # ppo: actions relative to the current pose (`tracking_ppo`)
+    bc_steps: int = 0  # ppo: steps pretraining the policy on the references (`tracking_ppo`)
+    bc_lead: int = 2  # ppo: frames ahead of the reference pose that pretraining aims at
+    preset: str | None = None  # the defaults started from: paper | cpu (`LOWLEVEL_PRESETS`)
 
     kind: typing.ClassVar[str] = "lowlevel"
     large_work: typing.ClassVar[bool] = False  # small-batch acting: scale out with processes
@@ -91,13 +111,37 @@ class LowLevelTrainConfig(TrainConfig):
         if self.policy not in POLICIES:
             raise UsageError(f"--policy-kind must be one of {', '.join(POLICIES)}, not "
                              f"{self.policy!r}")
-        check_fields(self, hidden=at_least(1), layers=at_least(1),
+        check_fields(self, algorithm=one_of(*ALGORITHMS),
+                     preset=optional(one_of(*LOWLEVEL_PRESETS)),
+                     hidden=at_least(1), layers=at_least(1),
                      latent_dim=optional(at_least(1)), latent_offset=at_least(0),
                      termination_threshold=above(0.0), time_limit=optional(above(0.0)),
-                     min_steps=at_least(1), comic_latent_dim=at_least(1), eval_envs=at_least(1))
+                     min_steps=at_least(1), comic_latent_dim=at_least(1), eval_envs=at_least(1),
+                     eval_episodes=at_least(1), eval_seconds=above(0.0), bc_steps=at_least(0),
+                     bc_lead=at_least(1))
+
+        if self.algorithm == "ppo":
+            if self.policy != "vmpo-latent":
+                raise UsageError("--policy-kind comic trains with V-MPO only (--preset paper)")
+            if (self.batch_size * self.ppo.unroll) % self.ppo.minibatches:
+                raise UsageError(f"--envs x --unroll ({self.batch_size} x {self.ppo.unroll}) "
+                                 f"must split into {self.ppo.minibatches} minibatches")
+            per = self.ppo.steps_per_iteration
+            for name in ("steps", "checkpoint_every", "eval_every"):
+                if getattr(self, name) % per:
+                    raise UsageError(f"--{name.replace('_', '-')} must be a multiple of "
+                                     f"{per} (PPO minibatch steps per iteration)")
 
     @property
-    def samples_per_step(self) -> int:
+    def unroll(self) -> int:
+        return self.ppo.unroll if self.algorithm == "ppo" else self.vmpo.unroll
+
+    @property
+    def samples_per_step(self) -> float:
+        """Environment samples per loop step and process (a PPO iteration's samples are
+        spread over its epochs x minibatches steps)."""
+        if self.algorithm == "ppo":
+            return self.batch_size * self.ppo.unroll / self.ppo.steps_per_iteration
         return self.batch_size * self.vmpo.unroll
 
     def env_config(self) -> TrackingEnvConfig:
@@ -109,16 +153,50 @@ class LowLevelTrainConfig(TrainConfig):
                                  reference_observations=references)
 
 
+LOWLEVEL_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "batch_size": 160, "hidden": 1024, "layers": 4, "lr": 1e-4,
+        "vmpo.epsilon_eta": 0.1, "vmpo.epsilon_alpha_mu": 0.1, "vmpo.epsilon_alpha_sigma": 1e-5,
+        "vmpo.init_eta": 1.0, "vmpo.init_alpha_mu": 1.0, "vmpo.init_alpha_sigma": 1.0,
+        "vmpo.gamma": 0.95, "vmpo.unroll": 32,
+    },
+    "cpu": {
+        "algorithm": "ppo", "batch_size": 64, "hidden": 512, "layers": 2, "lr": 3e-4,
+        "steps": 20 * 5000, "checkpoint_every": 20 * 50, "eval_every": 20 * 50,
+        "residual_actions": True, "bc_steps": 2000,
+    },
+}
+"""`train lowlevel --preset NAME`: the settings that differ from `LowLevelTrainConfig`'s
+defaults. ``paper``: the paper's public config (V-MPO, 4 x 1024, 160 trajectories x 32 steps
+per update, lr 1e-4, KL bounds eta 0.1 / mu 0.1 / sigma 1e-5, every dual starting at 1.0, gamma
+0.95). ``cpu``: PPO with normalised inputs and actions relative to the current pose on 2 x 512
+ELU networks, 64 humanoids x 32 steps per iteration, 5 epochs of 4 minibatches (the README's
+pilot table)."""
+
+
+def lowlevel_preset(name: str, **overrides: Any) -> "LowLevelTrainConfig":
+    """The `LowLevelTrainConfig` of preset ``name``, then ``overrides`` (`replace_config`)."""
+    if name not in LOWLEVEL_PRESETS:
+        raise UsageError(f"--preset {name!r}: must be one of {', '.join(LOWLEVEL_PRESETS)}")
+    return replace_config(replace_config(LowLevelTrainConfig(preset=name),
+                                         **LOWLEVEL_PRESETS[name]), **overrides)
+
+
 def observation_layout(env_config: TrackingEnvConfig) -> ObservationLayout:
     """The value observations of a `TrackingEnv` with ``env_config``, in its order (without
     building one)."""
     return ObservationLayout.of(observation_sizes(env_config), value_observation_names(env_config))
 
 
-def build_learner(config: LowLevelTrainConfig) -> tuple[VMPOLearner, ObservationLayout]:
-    """The (untrained) learner of ``config`` and the observation layout it reads."""
+def build_learner(config: LowLevelTrainConfig
+                  ) -> tuple[VMPOLearner | TrackingPPOLearner, ObservationLayout]:
+    """The (untrained) learner of ``config`` and the observation layout it reads; its
+    ``policy`` is the network a trained run deploys (`rl.policy.load_lowlevel`)."""
     env_config = config.env_config()
     layout = observation_layout(env_config)
+    if config.algorithm == "ppo":
+        ppo = dataclasses.replace(config.ppo, hidden=config.hidden, layers=config.layers)
+        return TrackingPPOLearner(layout, ppo, config.residual_actions), layout
     vmpo = config.vmpo
     if config.policy == "comic":
         policy = ComicPolicy(layout, env_config.reference_observations, config.hidden,
@@ -135,11 +213,14 @@ def build_learner(config: LowLevelTrainConfig) -> tuple[VMPOLearner, Observation
 class LowLevelData:
     """What `fit_lowlevel` learns from: reference ``clips`` (dm_control features, one dt), their
     per-clip ``latents`` (T_c, latent_dim) (None: the comic policy, which does not read them),
-    and the ``provenance`` to record."""
+    and the ``provenance`` to record; ``val_clips`` / ``val_latents``: held-out clips, only
+    evaluated."""
 
     clips: Sequence[Clip]
     latents: Sequence[np.ndarray] | None = None
     provenance: dict[str, str] = field(default_factory=dict)
+    val_clips: Sequence[Clip] = ()
+    val_latents: Sequence[np.ndarray] | None = None
 
 
 def fit_lowlevel(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: DistContext
@@ -155,14 +236,17 @@ def fit_lowlevel(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, c
         trained = evaluate.latest or evaluate(learner)
         zero = evaluate.actor(lambda vectors: torch.zeros(len(vectors), v2020.NU))
     return {**result.summary(),
-            "env_samples": result.step * config.samples_per_step * ctx.world_size,
+            "env_samples": int(result.step * config.samples_per_step * ctx.world_size),
             **{f"eval_{k}": v for k, v in trained.items()},
             **{f"zero_action_{k}": v for k, v in zero.items() if k != "episodes"}}
 
 
 class ClipStartEvaluation:
-    """`rollout.evaluate_from_clip_starts` of a learner's policy mean (``self(learner)``; the
-    last result is ``latest``) or of any actor (`actor`)."""
+    """A learner's policy mean (``self(learner)``; the last result is ``latest``) or any actor
+    (`actor`), evaluated two ways: one episode from the first frame of every training clip
+    (`rollout.evaluate_from_clip_starts`: ``reward_per_step``, ``episode_length``, ...), and
+    `rollout.evaluate_tracking` from random frames over ``eval_seconds`` on the training clips
+    (``tracking_*``) and on the held-out clips (``heldout_*``, when there are any)."""
 
     def __init__(self, config: LowLevelTrainConfig, data: LowLevelData, layout: ObservationLayout,
                  device: torch.device):
@@ -170,33 +254,54 @@ class ClipStartEvaluation:
         self.latest: dict[str, float] = {}
 
     def actor(self, actor) -> dict[str, float]:
-        return evaluate_from_clip_starts(actor, self.data.clips, self.data.latents,
-                                         self.config.env_config(), self.layout,
-                                         self.config.eval_envs)
+        config, data = self.config, self.data
+        figures = evaluate_from_clip_starts(actor, data.clips, data.latents, config.env_config(),
+                                            self.layout, config.eval_envs)
+        sets = [("tracking", data.clips, data.latents, config.eval_episodes)]
+        if data.val_clips:
+            sets.append(("heldout", data.val_clips, data.val_latents,
+                         max(len(data.val_clips), config.eval_episodes // 2)))
+        for prefix, clips, latents, episodes in sets:
+            tracking = evaluate_tracking(actor, clips, latents, config.env_config(), self.layout,
+                                         episodes, config.eval_seconds, seed=config.seed,
+                                         max_envs=config.eval_envs)
+            figures.update({f"{prefix}_{k}": v for k, v in tracking.items()})
+        return figures
 
-    def __call__(self, learner: VMPOLearner) -> dict[str, float]:
+    def __call__(self, learner: VMPOLearner | TrackingPPOLearner) -> dict[str, float]:
         self.latest = self.actor(lambda vectors: learner.policy(vectors.to(self.device)).mean)
         return self.latest
 
 
 def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: DistContext
-             ) -> tuple[VMPOLearner, LoopResult, ClipStartEvaluation]:
-    """The V-MPO training of `fit_lowlevel`: this process's environments and collector, then
-    `vmpo.update` steps through the shared loop (with exact resume of the environments).
-    Returns the learner, the loop's result and the evaluation it validated with."""
+             ) -> tuple[VMPOLearner | TrackingPPOLearner, LoopResult, ClipStartEvaluation]:
+    """The RL training of `fit_lowlevel`: this process's environments and collector, then
+    `vmpo.update` steps (or PPO minibatch steps, ``algorithm`` ppo) through the shared loop
+    (with exact resume of the environments). Returns the learner, the loop's result and the
+    evaluation it validated with."""
     if data.latents is None and config.policy != "comic":
         raise UsageError("the vmpo-latent policy needs reference latents")
     torch.manual_seed(config.seed)
     learner, layout = build_learner(config)
     env = TrackingEnv(data.clips, config.batch_size, config.env_config(), latents=data.latents,
                       seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
+    evaluate = ClipStartEvaluation(config, data, layout, ctx.device)
+    validate = evaluate if config.eval_every else None
+    if isinstance(learner, TrackingPPOLearner):
+        if config.bc_steps and run.latest_checkpoint() is None:  # a fresh run: pretrain
+            pretrain_on_references(learner, env, layout, config.bc_steps, config.bc_lead,
+                                   stream_seed(config.seed, BC_STREAM, ctx.rank))
+        collector = TrackingPPOCollector(env, learner, layout, learner.config, config.seed,
+                                         ctx.rank, ctx.device)
+        result = train_loop(learner, callable_batches(collector.sample), config, run, ctx,
+                            provenance=data.provenance, validate=validate, state=collector,
+                            log_extras=collector.log_extras)
+        return learner, result, evaluate
     collector = RolloutCollector(env, learner, layout, config.vmpo.unroll, config.seed,
                                  ctx.rank, ctx.device)
-    evaluate = ClipStartEvaluation(config, data, layout, ctx.device)
     result = train_loop(
         learner, None, config, run, ctx, provenance=data.provenance,
-        validate=evaluate if config.eval_every else None, state=collector,
-        log_extras=collector.log_extras,
+        validate=validate, state=collector, log_extras=collector.log_extras,
         update=lambda step, optimizer_step: update(learner, collector.collect, optimizer_step,
                                                    step))
     return learner, result, evaluate

@@ -148,22 +148,30 @@ class PPOLearner(nn.Module):
         return self.value(inputs).squeeze(-1)
 
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        config = self.config
         mean, std = self.policy(batch["inputs"])
-        log_prob = gaussian_log_prob(batch["actions"], mean, std)
-        log_ratio = log_prob - batch["log_prob"]
-        ratio = log_ratio.exp()
-        advantages = batch["advantages"]
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        clipped = ratio.clamp(1.0 - config.clip_ratio, 1.0 + config.clip_ratio)
-        policy_loss = -torch.minimum(ratio * advantages, clipped * advantages).mean()
-        value_loss = 0.5 * F.mse_loss(self.values(batch["inputs"]), batch["returns"])
-        entropy = (torch.log(std) + 0.5 * math.log(2.0 * math.pi * math.e)).sum()
-        loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy
-        with torch.no_grad():
-            approx_kl = ((ratio - 1.0) - log_ratio).mean()
-            clip_fraction = ((ratio - 1.0).abs() > config.clip_ratio).float().mean()
-        return {"loss": loss, "policy_loss": policy_loss.detach(),
-                "value_loss": value_loss.detach(), "entropy": entropy.detach(),
-                "approx_kl": approx_kl, "clip_fraction": clip_fraction,
-                "action_std": std.detach().mean()}
+        return ppo_loss(mean, std, self.values(batch["inputs"]), batch, self.config)
+
+
+def ppo_loss(mean: Tensor, std: Tensor, values: Tensor, batch: dict[str, Tensor],
+             config: PPOConfig) -> dict[str, Tensor]:
+    """The PPO loss of a minibatch (module docstring) from the policy's ``mean`` (B, A) and
+    ``std`` (A,) or (B, A) and the ``values`` (B,) of its samples; ``batch`` holds ``actions``,
+    ``log_prob`` (acting policy), ``advantages`` and ``returns``. Returns the loss and the
+    figures logged."""
+    log_prob = gaussian_log_prob(batch["actions"], mean, std)
+    log_ratio = log_prob - batch["log_prob"]
+    ratio = log_ratio.exp()
+    advantages = batch["advantages"]
+    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    clipped = ratio.clamp(1.0 - config.clip_ratio, 1.0 + config.clip_ratio)
+    policy_loss = -torch.minimum(ratio * advantages, clipped * advantages).mean()
+    value_loss = 0.5 * F.mse_loss(values, batch["returns"])
+    entropy = (torch.log(std) + 0.5 * math.log(2.0 * math.pi * math.e)).sum(-1).mean()
+    loss = policy_loss + config.value_coef * value_loss - config.entropy_coef * entropy
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean()
+        clip_fraction = ((ratio - 1.0).abs() > config.clip_ratio).float().mean()
+    return {"loss": loss, "policy_loss": policy_loss.detach(),
+            "value_loss": value_loss.detach(), "entropy": entropy.detach(),
+            "approx_kl": approx_kl, "clip_fraction": clip_fraction,
+            "action_std": std.detach().mean()}

@@ -156,3 +156,57 @@ def evaluate_from_clip_starts(actor: Actor, clips: Sequence[Clip],
     return {"reward_per_step": float(returns.sum() / max(lengths.sum(), 1)),
             "episode_length": float(lengths.mean()), "episode_return": float(returns.mean()),
             "episodes": len(clips)}
+
+
+@torch.no_grad()
+def evaluate_tracking(actor: Actor, clips: Sequence[Clip], latents: Sequence[np.ndarray] | None,
+                      config: TrackingEnvConfig, layout: ObservationLayout, episodes: int = 64,
+                      seconds: float = 10.0, seed: int = 0, max_envs: int = 64
+                      ) -> dict[str, float]:
+    """Honest tracking figures: ``episodes`` episodes, clip ``k mod len(clips)`` for episode k,
+    each started at a reference frame drawn uniformly (from ``seed``) where ``seconds`` of the
+    clip remain (its first frame when the clip is shorter) and lasting ``seconds`` or to the
+    clip's end (its full length), unless it terminates first.
+
+    Returns ``reward_per_step`` (over the frames played), ``reward_per_step_full`` (over the
+    full lengths: a fall counts the missing steps as 0), ``completion_rate`` (episodes that
+    reach their full length), ``seconds_to_termination`` (mean seconds played, a completed
+    episode counting its full length), ``mpjpe_cm`` (mean body position error over the frames
+    played) and ``episodes``."""
+    config = dataclasses.replace(config, init_at_clip_start=False, time_limit=None)
+    env = TrackingEnv(clips, min(episodes, max_envs), config, latents=latents, seed=seed)
+    dt = env.control_timestep
+    horizon = int(round(seconds / dt))
+    clip_index = np.arange(episodes) % len(clips)
+    last = env.references.last_step[clip_index]
+    latest_start = np.maximum(last - horizon, 0)
+    start = np.floor(np.random.default_rng(seed).random(episodes) * (latest_start + 1))
+    start = np.minimum(start.astype(np.int64), latest_start)
+    full = np.minimum(horizon, last - start)
+    returns, errors = np.zeros(episodes), np.zeros(episodes)
+    played = np.zeros(episodes, np.int64)
+    terminated_any = np.zeros(episodes, dtype=bool)
+    num_envs = env.num_envs
+    for first in range(0, episodes, num_envs):
+        chunk = np.arange(first, min(first + num_envs, episodes))
+        rows = np.resize(chunk, num_envs)  # the last chunk repeats episodes; counted once
+        obs = env.reset_at(clip_index[rows], start[rows])
+        running = np.zeros(num_envs, dtype=bool)
+        running[:len(chunk)] = True
+        while running.any():
+            vector = torch.from_numpy(observation_vector(obs, layout))
+            actions = actor(vector).clamp(-1.0, 1.0).cpu().numpy().astype(np.float64)
+            obs, reward, terminated, truncated, info = env.step(actions)
+            live = rows[running]
+            returns[live] += reward[running]
+            errors[live] += info["mpjpe"][running]
+            played[live] += 1
+            terminated_any[live] |= terminated[running]
+            running &= ~(terminated | truncated) & (played[rows] < full[rows])
+    completed = ~terminated_any
+    return {"reward_per_step": float(returns.sum() / max(played.sum(), 1)),
+            "reward_per_step_full": float(returns.sum() / max(full.sum(), 1)),
+            "completion_rate": float(completed.mean()),
+            "seconds_to_termination": float(np.where(completed, full, played).mean() * dt),
+            "mpjpe_cm": float(100.0 * errors.sum() / max(played.sum(), 1)),
+            "episodes": int(episodes)}

@@ -1,0 +1,313 @@
+"""PPO for the low-level tracking policy (`train lowlevel --preset cpu`): the same task, the same
+act(proprioception, z, XY offset) interface as the V-MPO policy, and what made it learn on a CPU.
+
+- **Inputs normalised** by running statistics (`ppo.RunningNorm`): the policy's own columns
+  (proprioception, the reference latent, the XY offset) and, for the value function, every
+  value observation (the policy's plus the privileged reference root positions).
+- **Actions relative to the current pose** (``residual``): the policy's mean is the control
+  that holds the current joint angles plus the network's output, so an untrained policy stands
+  still instead of driving every joint to the middle of its range (and falling in 0.3 s).
+- **Pretrained on the references** (`pretrain_on_references`, before the first iteration):
+  the policy's mean is fitted to the controls that aim every actuator at the reference pose
+  ``bc_lead`` frames ahead, on the states that following those controls (then a half-and-half
+  mix with the policy's own actions: DAgger) leads to. In about a CPU-minute it learns to read
+  the pose from the latent and follows the reference for about a second before it falls, as
+  those controls themselves do; RL then has to learn the balance.
+- A state-independent log std, ELU MLPs, GAE; one loop step = one minibatch gradient step, so
+  ``ppo.epochs x ppo.minibatches`` steps make one iteration (`ppo` module docstring).
+
+Resumes exactly at iteration boundaries (checkpoints hold the environments, `EnvStateCheckpoint`,
+and the normalisers are buffers of the model).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from mocapkit.envs.physics import joint_targets_to_controls
+from mocapkit.envs.tracking import TrackingEnv
+from mocapkit.kinematics import v2020
+from mocapkit.rl.env_state import EnvStateCheckpoint
+from mocapkit.rl.networks import LatentPolicy, ObservationLayout, PolicyOutput
+from mocapkit.rl.ppo import PPOConfig, RunningNorm, gae, gaussian_log_prob, mlp, ppo_loss
+from mocapkit.rl.rollout import observation_vector
+from mocapkit.train.sampling import stream_seed
+
+ROLLOUT_STREAM = 1
+SHUFFLE_STREAM = 3
+
+
+class ResidualGaussianPolicy(nn.Module):
+    """The deployed policy: raw observation vectors (..., layout.size) -> `PolicyOutput` (mean,
+    state-independent std) over the 56 controls, reading `LatentPolicy.inputs` normalised by
+    running statistics, the mean offset by `pose_controls` (with ``residual``). Like
+    `LatentPolicy`, ``decode`` takes a latent in place of the observed one."""
+
+    inputs = LatentPolicy.inputs
+    latent_noise_size = 0
+
+    def __init__(self, layout: ObservationLayout, hidden: int, layers: int, init_std: float,
+                 residual: bool):
+        super().__init__()
+        self.residual = residual
+        self.latent_size = layout.sizes[layout.names.index("reference_latent")]
+        for name, names in (("columns", self.inputs), ("joint_columns", ("joints_pos",)),
+                            ("latent_columns", ("reference_latent",))):
+            self.register_buffer(name, torch.tensor(layout.columns(names)), persistent=False)
+        _, index = v2020.shared_model()
+        low, high = index.joint_range[index.actuator_joint].T  # joints_pos is in actuator order
+        self.register_buffer("joint_centre", torch.tensor((high + low) / 2, dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("joint_half_range",
+                             torch.tensor((high - low) / 2, dtype=torch.float32),
+                             persistent=False)
+        self.norm = RunningNorm(len(self.columns))
+        self.mean = mlp(len(self.columns), hidden, layers, v2020.NU)
+        with torch.no_grad():
+            self.mean[-1].weight.mul_(0.01)
+            self.mean[-1].bias.zero_()
+        self.log_std = nn.Parameter(torch.full((v2020.NU,), math.log(init_std)))
+
+    def normalise(self, observations: Tensor) -> Tensor:
+        return self.norm(observations.index_select(-1, self.columns))
+
+    def pose_controls(self, observations: Tensor) -> Tensor:
+        """(..., 56) the controls that aim every actuator at its joint's current angle (zeros
+        without ``residual``)."""
+        if not self.residual:
+            return observations.new_zeros(observations.shape[:-1] + (v2020.NU,))
+        joints = observations.index_select(-1, self.joint_columns)
+        return (joints - self.joint_centre) / self.joint_half_range
+
+    def head(self, normalised: Tensor, offset: Tensor) -> tuple[Tensor, Tensor]:
+        """(mean, std) from normalised inputs and the pose offset."""
+        return self.mean(normalised) + offset, self.log_std.exp()
+
+    def forward(self, observations: Tensor, latent_noise: Tensor | None = None) -> PolicyOutput:
+        mean, std = self.head(self.normalise(observations), self.pose_controls(observations))
+        return PolicyOutput(mean, std.expand_as(mean))
+
+    def decode(self, observations: Tensor, latent: Tensor) -> PolicyOutput:
+        """The action distribution with ``latent`` (..., d) in place of the observed one."""
+        observations = observations.clone()
+        observations[..., self.latent_columns] = latent
+        return self(observations)
+
+
+class TrackingPPOLearner(nn.Module):
+    """The policy (`ResidualGaussianPolicy`) and the value network on every value observation,
+    normalised by its own running statistics; ``loss(batch)`` is a minibatch's PPO loss on the
+    inputs stored when acting (``policy_inputs``, ``value_inputs``, ``offset``)."""
+
+    def __init__(self, layout: ObservationLayout, config: PPOConfig, residual: bool = True):
+        super().__init__()
+        self.config = config
+        self.policy = ResidualGaussianPolicy(layout, config.hidden, config.layers,
+                                             config.init_std, residual)
+        self.value_norm = RunningNorm(layout.size)
+        self.value = mlp(layout.size, config.hidden, config.layers, 1)
+
+    def values(self, value_inputs: Tensor) -> Tensor:
+        return self.value(value_inputs).squeeze(-1)
+
+    def act(self, observations: Tensor) -> Tensor:
+        """Mean actions (N, 56) in [-1, 1] of raw observation vectors (N, layout.size)."""
+        return self.policy(observations).mean.clamp(-1.0, 1.0)
+
+    def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        mean, std = self.policy.head(batch["policy_inputs"], batch["offset"])
+        return ppo_loss(mean, std, self.values(batch["value_inputs"]), batch, self.config)
+
+
+class TrackingPPOCollector(EnvStateCheckpoint):
+    """Serves `TrackingPPOLearner` minibatches: at the first loop step of every iteration it
+    steps the humanoids ``ppo.unroll`` times with the current policy (noise from (seed,
+    iteration, rank)), computes GAE on the summed reward, then updates the normalisers; the
+    iteration's minibatches follow in an order from (seed, iteration, epoch, rank)."""
+
+    def __init__(self, env: TrackingEnv, learner: TrackingPPOLearner, layout: ObservationLayout,
+                 config: PPOConfig, seed: int, rank: int = 0,
+                 device: torch.device = torch.device("cpu")):
+        self.env, self.learner, self.layout, self.config = env, learner, layout, config
+        self.seed, self.rank, self.device = seed, rank, device
+        self.observations = observation_vector(env.reset(), layout)
+        self.flat: dict[str, Tensor] = {}
+        self.order = torch.empty(0, dtype=torch.long)
+        self._reset_counters()
+
+    @property
+    def samples_per_iteration(self) -> int:
+        return self.env.num_envs * self.config.unroll
+
+    def _reset_counters(self) -> None:
+        self.stepping_s = self.inference_s = 0.0
+        self.iterations = self.episodes = self.episode_steps = self.steps_seen = 0
+        self.episode_return = self.reward_sum = 0.0
+
+    def sample(self, step: int) -> dict[str, Tensor]:
+        ppo = self.config
+        iteration, within = divmod(step, ppo.steps_per_iteration)
+        epoch, minibatch = divmod(within, ppo.minibatches)
+        if within == 0:
+            self._collect(iteration)
+        if minibatch == 0:
+            generator = torch.Generator().manual_seed(
+                stream_seed(self.seed, SHUFFLE_STREAM, iteration, epoch, self.rank))
+            self.order = torch.randperm(self.samples_per_iteration, generator=generator)
+        size = self.samples_per_iteration // ppo.minibatches
+        rows = self.order[minibatch * size:(minibatch + 1) * size]
+        return {name: value[rows] for name, value in self.flat.items()}
+
+    @torch.no_grad()
+    def _collect(self, iteration: int) -> None:
+        env, learner, ppo, device = self.env, self.learner, self.config, self.device
+        steps, envs = ppo.unroll, env.num_envs
+        generator = torch.Generator().manual_seed(
+            stream_seed(self.seed, ROLLOUT_STREAM, iteration, self.rank))
+        raw = torch.empty(steps + 1, envs, self.layout.size)
+        policy_inputs = torch.empty(steps, envs, len(learner.policy.columns))
+        value_inputs = torch.empty(steps, envs, self.layout.size)
+        offsets = torch.empty(steps, envs, v2020.NU)
+        actions = torch.empty(steps, envs, v2020.NU)
+        log_prob = torch.empty(steps, envs)
+        values = torch.empty(steps + 1, envs)
+        rewards = torch.empty(steps, envs)
+        terminated = torch.empty(steps, envs, dtype=torch.bool)
+        truncated = torch.empty(steps, envs, dtype=torch.bool)
+        final_values = torch.zeros(steps, envs)
+        for t in range(steps):
+            tick = time.perf_counter()
+            raw[t] = torch.from_numpy(self.observations)
+            observed = raw[t].to(device)
+            inputs, value_input = learner.policy.normalise(observed), learner.value_norm(observed)
+            offset = learner.policy.pose_controls(observed)
+            mean, std = learner.policy.head(inputs, offset)
+            mean, std = mean.cpu(), std.cpu()
+            actions[t] = mean + std * torch.randn(envs, v2020.NU, generator=generator)
+            log_prob[t] = gaussian_log_prob(actions[t], mean, std)
+            values[t] = learner.values(value_input).cpu()
+            policy_inputs[t], value_inputs[t], offsets[t] = inputs.cpu(), value_input.cpu(), \
+                offset.cpu()
+            tock = time.perf_counter()
+            next_obs, reward, term, trunc, info = env.step(
+                actions[t].clamp(-1.0, 1.0).to(torch.float64).numpy())
+            rewards[t] = torch.from_numpy(reward * ppo.reward_scale)
+            terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
+            if trunc.any():
+                rows = np.flatnonzero(trunc)
+                final = torch.from_numpy(
+                    observation_vector(info["final_observation"], self.layout)[rows])
+                final_values[t, rows] = learner.values(learner.value_norm(final.to(device))).cpu()
+            ended = term | trunc
+            self.episodes += int(ended.sum())
+            self.episode_steps += int(info["episode_length"].sum())
+            self.episode_return += float(info["episode_return"].sum())
+            self.reward_sum += float(reward.sum())
+            self.steps_seen += envs
+            self.observations = observation_vector(next_obs, self.layout)
+            self.inference_s += tock - tick
+            self.stepping_s += time.perf_counter() - tock
+        raw[steps] = torch.from_numpy(self.observations)
+        values[steps] = learner.values(learner.value_norm(raw[steps].to(device))).cpu()
+        advantages, returns = gae(rewards, values, terminated, truncated, final_values,
+                                  ppo.gamma, ppo.gae_lambda)
+        seen = raw[:-1].to(device)
+        learner.policy.norm.update(seen.index_select(-1, learner.policy.columns))
+        learner.value_norm.update(seen)
+        self.flat = {"policy_inputs": policy_inputs.flatten(0, 1),
+                     "value_inputs": value_inputs.flatten(0, 1),
+                     "offset": offsets.flatten(0, 1), "actions": actions.flatten(0, 1),
+                     "log_prob": log_prob.flatten(), "advantages": advantages.flatten(),
+                     "returns": returns.flatten()}
+        self.iterations += 1
+
+    def log_extras(self) -> dict[str, float]:
+        """Since the last call: seconds per iteration stepping the humanoids and in inference,
+        the reward per step, and the mean length (control steps) and return of the episodes
+        that ended (NaN when none did)."""
+        iterations, episodes = max(self.iterations, 1), self.episodes or float("nan")
+        out = {"stepping_s": self.stepping_s / iterations,
+               "inference_s": self.inference_s / iterations,
+               "reward_per_step": self.reward_sum / max(self.steps_seen, 1),
+               "train_episode_length": self.episode_steps / episodes,
+               "train_episode_return": self.episode_return / episodes}
+        self._reset_counters()
+        return out
+
+
+
+
+def reference_following_rollout(env: TrackingEnv, layout: ObservationLayout, steps: int,
+                                lead: int, act, oracle_share: float, noise: float,
+                                generator: np.random.Generator) -> tuple[Tensor, Tensor]:
+    """Reset ``env``, step it ``steps`` times and return (observations (steps x N,
+    layout.size), labels (steps x N, 56)): each label is the control that aims every actuator
+    at the reference pose ``lead`` frames ahead; the humanoids act with that label (a share
+    ``oracle_share`` of the steps, drawn per humanoid and step) or with ``act(observation
+    vectors)``, plus N(0, ``noise``^2), so that the states are the ones a policy meets
+    (DAgger)."""
+    observations, labels = [], []
+    vector = observation_vector(env.reset(), layout)
+    refs, index = env.references, env.physics.index
+    for _ in range(steps):
+        rows = refs.rows(env.clip_index, np.minimum(env.time_step + lead,
+                                                    refs.last_step[env.clip_index]))
+        label = joint_targets_to_controls(refs.get("joints", rows), index).clip(-1.0, 1.0)
+        with torch.no_grad():
+            own = act(torch.from_numpy(vector)).numpy().astype(np.float64)
+        use_label = generator.random(env.num_envs) < oracle_share
+        action = np.where(use_label[:, None], label, own)
+        action = action + noise * generator.standard_normal(action.shape)
+        observations.append(vector)
+        labels.append(label.astype(np.float32))
+        observed, *_ = env.step(action.clip(-1.0, 1.0))
+        vector = observation_vector(observed, layout)
+    return torch.from_numpy(np.concatenate(observations)), torch.from_numpy(np.concatenate(labels))
+
+
+BC_ROUNDS = (1.0, 0.5)
+"""Pretraining rounds: the share of steps acted by the reference-following labels in each
+(DAgger's beta); each round collects `BC_ROLLOUT_STEPS` steps on every humanoid."""
+BC_ROLLOUT_STEPS = 100
+BC_ACTION_NOISE = 0.05
+
+
+def pretrain_on_references(learner: TrackingPPOLearner, env: TrackingEnv,
+                           layout: ObservationLayout, steps: int, lead: int, seed: int,
+                           batch_size: int = 256, lr: float = 1e-3) -> float:
+    """Fit the policy's mean to reference-following labels by MSE (DAgger over `BC_ROUNDS`,
+    states from `reference_following_rollout`), ``steps`` gradient steps in all; both
+    normalisers' statistics start from the first round's observations. Returns the last
+    steps' mean squared error. The std and the value network stay as they are."""
+    policy = learner.policy
+    generator = np.random.default_rng(seed)
+    torch_generator = torch.Generator().manual_seed(seed)
+    optimizer = torch.optim.Adam(policy.mean.parameters(), lr=lr)
+    observations, labels, recent = [], [], []
+    for round_index, share in enumerate(BC_ROUNDS):
+        observed, label = reference_following_rollout(env, layout, BC_ROLLOUT_STEPS, lead,
+                                                      learner.act, share, BC_ACTION_NOISE,
+                                                      generator)
+        observations.append(observed)
+        labels.append(label)
+        if round_index == 0:
+            policy.norm.update(observed.index_select(-1, policy.columns))
+            learner.value_norm.update(observed)
+        every = torch.cat(observations)
+        inputs, offsets = policy.normalise(every), policy.pose_controls(every)
+        targets = torch.cat(labels)
+        for _ in range(steps // len(BC_ROUNDS)):
+            rows = torch.randint(len(inputs), (min(batch_size, len(inputs)),),
+                                 generator=torch_generator)
+            mean, _ = policy.head(inputs[rows], offsets[rows])
+            loss = (mean - targets[rows]).square().mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            recent = (recent + [loss.item()])[-50:]
+    return float(np.mean(recent)) if recent else float("nan")

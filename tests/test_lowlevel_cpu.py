@@ -1,0 +1,161 @@
+"""`train lowlevel --preset cpu|paper`: the presets, the PPO learner (actions relative to the
+current pose, normalised inputs, a loss that starts at ratio 1), determinism and exact resume,
+held-out clips, and the honest tracking evaluation (random starts, falls counting as zeros)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from test_vmpo import write_datasets
+
+from mocapkit.envs.physics import joint_targets_to_controls
+from mocapkit.envs.tracking import TrackingEnv
+from mocapkit.errors import UsageError
+from mocapkit.pipelines.lowlevel import train_lowlevel_stage
+from mocapkit.rl.lowlevel import (
+    LOWLEVEL_PRESETS,
+    LowLevelData,
+    build_learner,
+    fit_lowlevel,
+    lowlevel_preset,
+)
+from mocapkit.rl.policy import load_lowlevel
+from mocapkit.rl.rollout import evaluate_tracking, observation_vector
+from mocapkit.rl.tracking_ppo import TrackingPPOCollector, TrackingPPOLearner
+from mocapkit.sources.synthetic import synthetic_clip
+from mocapkit.train.trainer import train
+
+from cli_helpers import read_log
+
+LATENT_DIM = 4
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return [synthetic_clip("CLIP_A", 60, seed=1), synthetic_clip("CLIP_B", 70, seed=2)]
+
+
+@pytest.fixture(scope="module")
+def latents(clips):
+    rng = np.random.default_rng(0)
+    return [np.tanh(rng.normal(size=(clip.num_frames, LATENT_DIM))).astype(np.float32)
+            for clip in clips]
+
+
+def tiny_cpu(**overrides):
+    config = lowlevel_preset("cpu", steps=8, batch_size=4, hidden=16, latent_dim=LATENT_DIM,
+                             log_every=1, checkpoint_every=4, eval_every=4, device="cpu",
+                             eval_envs=4, eval_episodes=4, eval_seconds=0.6,
+                             **{"ppo.unroll": 6, "ppo.epochs": 2, "ppo.minibatches": 2})
+    return dataclasses.replace(config, **overrides)
+
+
+def test_presets_are_the_papers_and_the_cpu_recipe():
+    paper = lowlevel_preset("paper")
+    assert (paper.algorithm, paper.batch_size, paper.hidden, paper.layers) == ("vmpo", 160,
+                                                                                1024, 4)
+    vmpo = paper.vmpo
+    assert (vmpo.epsilon_eta, vmpo.epsilon_alpha_mu, vmpo.epsilon_alpha_sigma) == (0.1, 0.1, 1e-5)
+    assert (vmpo.init_eta, vmpo.init_alpha_mu, vmpo.init_alpha_sigma) == (1.0, 1.0, 1.0)
+    assert (vmpo.gamma, vmpo.unroll, paper.lr) == (0.95, 32, 1e-4)
+    cpu = lowlevel_preset("cpu")
+    assert cpu.algorithm == "ppo" and cpu.residual_actions and cpu.preset == "cpu"
+    assert set(LOWLEVEL_PRESETS) == {"paper", "cpu"}
+    with pytest.raises(UsageError, match="multiple of"):
+        lowlevel_preset("cpu", checkpoint_every=7)
+    with pytest.raises(UsageError, match="must be one of"):
+        lowlevel_preset("fast")
+
+
+def test_an_untrained_policy_holds_the_current_pose(clips, latents):
+    config = tiny_cpu()
+    learner, layout = build_learner(config)
+    assert isinstance(learner, TrackingPPOLearner)
+    env = TrackingEnv(clips, 3, config.env_config(), latents=latents, seed=0)
+    observations = env.reset()
+    with torch.no_grad():
+        mean = learner.policy(torch.from_numpy(observation_vector(observations, layout))).mean
+    index = env.physics.index
+    joints = env.physics.state.qpos[:, 7:]  # JOINT_NAMES order
+    hold = joint_targets_to_controls(joints, index)
+    np.testing.assert_allclose(mean.numpy(), hold, atol=0.05)  # the network adds ~0 at init
+    without = build_learner(dataclasses.replace(config, residual_actions=False))[0]
+    with torch.no_grad():
+        plain = without.policy(torch.from_numpy(observation_vector(observations, layout))).mean
+    assert plain.abs().max() < 0.05
+
+
+def test_the_first_minibatch_starts_at_ratio_one(clips, latents):
+    config = tiny_cpu()
+    learner, layout = build_learner(config)
+    env = TrackingEnv(clips, config.batch_size, config.env_config(), latents=latents, seed=0)
+    collector = TrackingPPOCollector(env, learner, layout, learner.config, seed=0)
+    batch = collector.sample(0)
+    assert len(batch["actions"]) == config.batch_size * config.ppo.unroll // 2
+    with torch.no_grad():
+        terms = learner.loss(batch)
+    assert float(terms["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(terms["clip_fraction"]) == 0.0
+    assert float(learner.policy.norm.count) == config.batch_size * config.ppo.unroll
+
+
+def test_same_seed_same_numbers_and_exact_resume(clips, latents, tmp_path):
+    config = tiny_cpu()
+
+    def run(name, steps=None, resume=False):
+        settings = config if steps is None else dataclasses.replace(config, steps=steps)
+        return train(fit_lowlevel, settings, LowLevelData(clips, latents), tmp_path / name,
+                     resume=resume)
+
+    first = run("a")
+    run("b")
+    run("c", steps=4)  # stops at an iteration boundary (checkpoint at 4)
+    (tmp_path / "c" / "checkpoints" / "final.pt").unlink()
+    resumed = run("c", resume=True)
+    losses = [[row["loss"] for row in read_log(tmp_path / name)] for name in "abc"]
+    assert losses[0] == losses[1] == losses[2]
+    assert resumed["eval_tracking_reward_per_step"] == first["eval_tracking_reward_per_step"]
+    assert first["env_samples"] == 2 * config.batch_size * config.ppo.unroll
+    for key in ("tracking_reward_per_step", "tracking_reward_per_step_full",
+                "tracking_completion_rate", "tracking_seconds_to_termination",
+                "tracking_mpjpe_cm"):
+        assert f"eval_{key}" in first and f"zero_action_{key}" in first
+    policy = load_lowlevel(tmp_path / "a")
+    observations = TrackingEnv(clips, 2, config.env_config(), latents=latents).reset()
+    action = policy.act(observations, latent=np.zeros((2, LATENT_DIM), np.float32))
+    assert action.shape == (2, 56) and torch.isfinite(action).all()
+
+
+def test_held_out_clips_are_not_trained_on(clips, tmp_path):
+    data, latents = write_datasets(tmp_path, clips)
+    config = tiny_cpu(val_clips="CLIP_B")
+    metrics = train_lowlevel_stage(data, latents, tmp_path / "run", config)
+    assert metrics["eval_heldout_episodes"] >= 1
+    assert metrics["eval_episodes"] == 1  # the clip-start evaluation: CLIP_A only
+    for bad, message in (("CLIP_X", "no clip CLIP_X"), ("CLIP_A,CLIP_B", "every clip"),
+                         ("CLIP_B:0-10", "whole clips")):
+        with pytest.raises(UsageError, match=message):
+            train_lowlevel_stage(data, latents, tmp_path / bad.replace(":", "_"),
+                                 tiny_cpu(val_clips=bad))
+
+
+def test_tracking_evaluation_counts_falls_as_missing_reward(clips, latents):
+    config = tiny_cpu()
+    learner, layout = build_learner(config)
+    zeros = lambda vectors: torch.zeros(len(vectors), 56)  # noqa: E731
+    figures = evaluate_tracking(zeros, clips, latents, config.env_config(), layout,
+                                episodes=4, seconds=1.5, seed=0, max_envs=3)
+    assert figures["episodes"] == 4
+    assert figures["completion_rate"] < 1.0  # zero actions fall within 1.5 s
+    assert figures["reward_per_step_full"] < figures["reward_per_step"]
+    assert 0.0 < figures["seconds_to_termination"] < 1.5
+    assert figures["mpjpe_cm"] > 0.0
+    again = evaluate_tracking(zeros, clips, latents, config.env_config(), layout,
+                              episodes=4, seconds=1.5, seed=0, max_envs=4)
+    assert again == figures  # batching does not change the figures
+    hold = evaluate_tracking(lambda v: learner.act(v), clips, latents, config.env_config(),
+                             layout, episodes=4, seconds=1.5, seed=0)
+    assert hold["seconds_to_termination"] > figures["seconds_to_termination"]
