@@ -268,6 +268,7 @@ def _maybe(value: float | None, fmt: str) -> str:
 def _run_offline(env: str, source: str, out: Path, stages: str | None, **settings) -> None:
     from mocapkit.pipelines import offline
 
+    force = settings.pop("force")
     seeds = settings.pop("seeds")
     integrations = settings.pop("integrations")
     if seeds is not None:
@@ -285,7 +286,8 @@ def _run_offline(env: str, source: str, out: Path, stages: str | None, **setting
         env, source, str(out), **{name: value for name, value in settings.items()
                                   if value is not None})
     outcomes = offline.run(config, parse_stages(stages),
-                           log=lambda line: console.print(line, highlight=False, markup=False))
+                           log=lambda line: console.print(line, highlight=False, markup=False),
+                           force=force)
     ran = [o.name for o in outcomes if o.status == "ran"]
     console.print(f"{env} pipeline in {out}: ran {', '.join(ran) or 'nothing'}; "
                   f"{sum(o.status == 'skipped' for o in outcomes)} up to date", highlight=False)
@@ -318,6 +320,9 @@ _HL_EVAL_EVERY = typer.Option(None, "--highlevel-eval-every", min=1, help="train
                               "samples between evaluations (default: a tenth of the samples).")
 _HL_EVAL_EPISODES = typer.Option(None, "--highlevel-eval-episodes", min=1, help="train_"
                                  "highlevel: episodes per evaluation (default 50).")
+_FORCE = typer.Option(False, "--force", help="When a finished stage's settings or inputs "
+                      "changed and later stages' outputs exist, move the old outputs aside "
+                      "(NAME.replaced-N) and re-run; without it the run stops.")
 _HL_WORKERS = typer.Option(None, "--highlevel-workers", min=1, help="train_highlevel: runs "
                            "trained at once, a process each (default 1; give each its own "
                            "core: runs use 1 thread).")
@@ -331,7 +336,7 @@ def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
                 highlevel_eval_every: int = _HL_EVAL_EVERY,
                 highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
-                highlevel_workers: int = _HL_WORKERS) -> None:
+                highlevel_workers: int = _HL_WORKERS, force: bool = _FORCE) -> None:
     """AntMaze: import -> train bc (8-d latents) -> encode -> train prior, resumably; then,
     opted into with --stages, train_highlevel: one high-level SAC run per prior integration and
     seed and OUT/compare.png of them (the paper's Fig. 8 at the chosen scale).
@@ -349,7 +354,7 @@ def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                  highlevel_preset=highlevel_preset, integrations=integrations,
                  highlevel_eval_every=highlevel_eval_every,
                  highlevel_eval_episodes=highlevel_eval_episodes,
-                 highlevel_workers=highlevel_workers)
+                 highlevel_workers=highlevel_workers, force=force)
 
 
 @command(writes=True, reads=True)
@@ -360,7 +365,7 @@ def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                 highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
                 highlevel_eval_every: int = _HL_EVAL_EVERY,
                 highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
-                highlevel_workers: int = _HL_WORKERS) -> None:
+                highlevel_workers: int = _HL_WORKERS, force: bool = _FORCE) -> None:
     """Kitchen: import -> train bc (10-d latents, 4 stacked observations) -> encode -> train
     prior, resumably; train_highlevel (opt-in with --stages) as in `run antmaze`.
 
@@ -376,4 +381,4 @@ def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
                  highlevel_preset=highlevel_preset, integrations=integrations,
                  highlevel_eval_every=highlevel_eval_every,
                  highlevel_eval_episodes=highlevel_eval_episodes,
-                 highlevel_workers=highlevel_workers)
+                 highlevel_workers=highlevel_workers, force=force)

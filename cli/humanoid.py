@@ -43,6 +43,10 @@ def run_humanoid(
     seed: int = typer.Option(None, "--seed", help="Seed of every stage (default 0)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or "
                                "cuda."),
+    force: bool = typer.Option(False, "--force", help="When a finished stage's settings or "
+                               "inputs changed and later stages' outputs exist, move the old "
+                               "outputs aside (NAME.replaced-N) and re-run; without it the run "
+                               "stops."),
 ) -> None:
     """The humanoid pipeline: convert -> train vae -> encode -> train prior -> sample ->
     train lowlevel, resumably (finished stages with unchanged inputs are skipped; a killed
@@ -60,7 +64,7 @@ def run_humanoid(
         vae={**overrides, **({"steps": vae_steps} if vae_steps else {})},
         prior={**overrides, **({"steps": prior_steps} if prior_steps else {})},
         lowlevel={"steps": lowlevel_steps} if lowlevel_steps else {})
-    outcomes = humanoid.run(config, parse_stages(stages), log=_log)
+    outcomes = humanoid.run(config, parse_stages(stages), log=_log, force=force)
     print_outputs(out, outcomes)
 
 

@@ -65,7 +65,7 @@ def train_lowlevel(
                                                 help="Tracking error (m / rad) that ends an "
                                                      "episode (paper: 0.3)."),
     init_std: float = typer.Option(None, "--init-std", min=0.0, help="Initial action "
-                                   "standard deviation (V-MPO: 0.3, cpu preset: 0.1)."),
+                                   "standard deviation (V-MPO: 0.3, cpu preset: 0.2)."),
     epsilon_alpha_mu: float = typer.Option(None, "--kl-mean-bound", min=0.0, help="V-MPO: "
                                            "bound on the mean part of KL(pi_old || pi)."),
     epsilon_alpha_sigma: float = typer.Option(None, "--kl-std-bound", min=0.0, help="V-MPO: "
@@ -115,3 +115,42 @@ def train_lowlevel(
            "vmpo.epsilon_alpha_sigma": epsilon_alpha_sigma})
     run_trainer(lambda ctx: train_lowlevel_stage(data, latents, run, config, resume=resumed,
                                                  ctx=ctx), run, config.device)
+
+
+@command(writes=True, reads=True)
+def lowlevel_report(
+    run: Path = typer.Argument(..., help="A finished `train lowlevel` run."),
+    data: Path = typer.Option(..., "--data", help="Motion dataset whose clips it tracks."),
+    out: Path = typer.Option(..., "--out", "-o", help="New directory for report.json, the "
+                             "pictures and the simulated motion dataset."),
+    latents: Path = typer.Option(None, "--latents", help="The latent dataset of --data "
+                                 "(default: the run's own)."),
+    prior: Path = typer.Option(None, "--prior", help="A `train prior` run on those latents: "
+                               "random walks driven by its samples too."),
+    episodes: int = typer.Option(10, "--episodes", min=1, help="Tracking episodes per clip "
+                                 "(random starts, 10 s or to the clip's end)."),
+    seed: int = SEED, threads: int = THREADS,
+) -> None:
+    """Show what a low-level controller does in physics: report.json (per clip: reward per step
+    over the frames played and over the full length, completion, seconds to the first
+    termination, MPJPE; random walks; controllability), tracking.png (the simulated humanoid
+    over its reference), walks.png (XY paths of random-latent walks from a standing start,
+    the paper's Fig. 9), controllability.png (Fig. 11) and motion/ (the simulated episodes as
+    a motion dataset, MCAP viewable in Foxglove).
+
+    Example: mocapkit lowlevel-report runs/lowlevel --data data/dm --out runs/lowlevel-report
+    """
+    from mocapkit import threads as thread_rule
+    from mocapkit.cli.common import console
+    from mocapkit.pipelines.lowlevel import report_lowlevel
+
+    thread_rule.apply(thread_rule.choose_threads(threads or 0, large_work=False))
+    report = report_lowlevel(run, data, out, latents=latents, prior=prior, episodes=episodes,
+                             seed=seed or 0)
+    for clip, figures in report["per_clip"].items():
+        console.print(f"{clip}: reward/step {figures['reward_per_step']:.3f} (full "
+                      f"{figures['reward_per_step_full']:.3f}), completion "
+                      f"{figures['completion_rate']:.0%}, "
+                      f"{figures['seconds_to_termination']:.1f} s, MPJPE "
+                      f"{figures['mpjpe_cm']:.1f} cm", highlight=False)
+    console.print(f"-> {out}", highlight=False)

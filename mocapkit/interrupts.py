@@ -8,9 +8,10 @@ released) and the CLI exits 130 / 143. An exception raised where Python can only
 signal is also remembered: long loops and the last step before an output is swapped in call
 `raise_if_pending`, the CLI checks `pending` when a command ends, and a watchdog thread, woken
 by the signal through a wakeup fd even while the main thread runs C code, ends the process after
-`GRACE_SECONDS` (deleting this process's staging folders and releasing its locks first:
-`outputs.cleanup_for_exit`). `exit_process` keeps late signals from killing the process in the
-interpreter's teardown. Forked children (worker pools) leave signals to their parent.
+`GRACE_SECONDS`. Both ways out (that forced exit and `exit_process`) run the exit hooks first
+(`add_exit_hook`: `outputs` deletes this process's staging folders and releases its locks).
+`exit_process` keeps late signals from killing the process in the interpreter's teardown.
+Forked children (worker pools) leave signals to their parent.
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ import signal
 import socket
 import sys
 import threading
-
-from mocapkit import outputs
+from typing import Callable
 
 GRACE_SECONDS = 1.5
 """Seconds between a signal and a forced exit when the command has not stopped by itself."""
@@ -70,9 +70,25 @@ def _watchdog(reader: socket.socket) -> None:
         if signum in SIGNALS:
             break
     threading.Event().wait(GRACE_SECONDS)
-    outputs.cleanup_for_exit()
+    run_exit_hooks()
     print(f"interrupted ({signal.Signals(signum).name})", file=sys.stderr, flush=True)
     os._exit(128 + signum)
+
+
+_exit_hooks: list[Callable[[], None]] = []
+
+
+def add_exit_hook(hook: Callable[[], None]) -> None:
+    """Call ``hook`` when the process ends through `exit_process` or the watchdog's forced
+    exit (`outputs` registers its cleanup: staging folders a signal left behind, however early
+    it came, are deleted)."""
+    if hook not in _exit_hooks:
+        _exit_hooks.append(hook)
+
+
+def run_exit_hooks() -> None:
+    for hook in _exit_hooks:
+        hook()
 
 
 def install() -> None:
@@ -111,6 +127,7 @@ def exit_process(code: int) -> None:
     for signum in SIGNALS:
         signal.signal(signum, record)
     atexit._run_exitfuncs()
+    run_exit_hooks()
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()

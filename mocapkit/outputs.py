@@ -38,6 +38,7 @@ from typing import Callable, Iterator, TypeVar
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import create_temporary
+from mocapkit.interrupts import add_exit_hook, raise_if_pending
 
 F = TypeVar("F", bound=Callable)
 
@@ -123,6 +124,7 @@ def _forget_in_child() -> None:
 
 
 os.register_at_fork(after_in_child=_forget_in_child)
+add_exit_hook(cleanup_for_exit)  # a staging folder a signal left registered never survives
 
 
 # -- the lock -----------------------------------------------------------------------------------
@@ -293,8 +295,6 @@ def pause_for_tests(point: str) -> None:
 def install_staged_dir(staging: Path, output: str | Path) -> None:
     """Move a complete staging folder to ``output``: the old output is renamed aside first
     (``.<name>.old-<pid>``, with an owner file), deleted only once the new one is in place."""
-    from mocapkit.interrupts import raise_if_pending
-
     raise_if_pending()  # an interrupt that was swallowed must not let a replacement through
     output = Path(output)
     (staging / OWNER_FILE).unlink(missing_ok=True)

@@ -82,6 +82,8 @@ class ConvertConfig:
         settings["sources"] = [_absolute(s) for s in self.sources]
         settings["asf"] = _absolute(self.asf) if self.asf else None
         settings["exclude"] = _absolute(self.exclude) if self.exclude else None
+        if self.loop_seconds == DEFAULT_LOOP_SECONDS:  # added later: at its default, the
+            del settings["loop_seconds"]  # manifests (and every key on them) stay as they were
         return settings
 
 

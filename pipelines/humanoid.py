@@ -50,7 +50,7 @@ from mocapkit.shards.manifest import manifest_sha256
 from mocapkit.train.config import (
     PriorTrainConfig,
     VAETrainConfig,
-    config_to_dict,
+    key_dict,
     replace_config,
 )
 from mocapkit.train.run_dir import RunDir
@@ -173,18 +173,18 @@ def stages(config: HumanoidConfig) -> list[Stage]:
         Stage("convert", lambda: {"settings": convert_config.to_json(),
                                   "sources": _sources_fingerprint(config.sources)},
               run_convert_stage),
-        Stage("train_vae", lambda: {"config": config_to_dict(config.vae_config()),
+        Stage("train_vae", lambda: {"config": key_dict(config.vae_config()),
                                     "data": manifest_sha256(data)}, run_vae),
         Stage("encode", lambda: {"vae": checkpoint(vae), "data": manifest_sha256(data)},
               run_encode),
-        Stage("train_prior", lambda: {"config": config_to_dict(config.prior_config(latents)),
+        Stage("train_prior", lambda: {"config": key_dict(config.prior_config(latents)),
                                       "latents": manifest_sha256(latents)}, run_prior),
         Stage("sample", lambda: {"prior": checkpoint(prior), "vae": checkpoint(vae),
                                  "data": manifest_sha256(data),
                                  "settings": [config.sample_seconds, config.sample_count,
                                               config.sample_temperature, config.seed]},
               run_sample),
-        Stage("train_lowlevel", lambda: {"config": config_to_dict(config.lowlevel_config()),
+        Stage("train_lowlevel", lambda: {"config": key_dict(config.lowlevel_config()),
                                          "data": manifest_sha256(data),
                                          "latents": manifest_sha256(latents)}, run_lowlevel),
     ]
@@ -192,13 +192,14 @@ def stages(config: HumanoidConfig) -> list[Stage]:
 
 @writes("config.out")
 def run(config: HumanoidConfig, selected: Sequence[str] | None = None,
-        log: Callable[[str], None] = print) -> list[StageOutcome]:
+        log: Callable[[str], None] = print, force: bool = False) -> list[StageOutcome]:
     """Run (or continue) the pipeline in ``config.out``; ``selected`` limits it to some
-    stages (the stages before them must have finished)."""
+    stages (the stages before them must have finished); ``force``: see
+    `runner.run_stages`."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", dataclasses.asdict(config))
-    return run_stages(out, stages(config), selected, log=log)
+    return run_stages(out, stages(config), selected, log=log, force=force)
 
 
 def _device(device: str) -> str:

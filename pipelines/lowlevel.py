@@ -82,3 +82,36 @@ def _val_clip_ids(spec: str | None, clip_ids: list[str]) -> set[str]:
     if wanted >= set(clip_ids):
         raise UsageError("--val-clips holds out every clip: nothing is left to train on")
     return wanted
+
+
+def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
+                    latents: str | Path | None = None, prior: str | Path | None = None,
+                    episodes: int = 10, seed: int = 0) -> dict[str, Any]:
+    """`mocapkit lowlevel-report`: `lowlevel_report.lowlevel_report` of the finished `train
+    lowlevel` run ``run`` on the clips of ``data`` with their ``latents`` (default: the run's
+    latent dataset, which must encode ``data``), built in a staging folder and moved to the
+    new folder ``out`` complete. Returns report.json's content."""
+    from mocapkit.fileio import is_occupied
+    from mocapkit.outputs import install_staged_dir, make_staging_dir
+    from mocapkit.pipelines.lowlevel_report import lowlevel_report
+    from mocapkit.runs import load_run
+
+    out = Path(out)
+    if is_occupied(out):
+        raise UsageError(f"--out {out} exists and is not empty: choose another --out")
+    policy = load_run(run, expect="lowlevel", flag="RUN ")
+    latents_path = latents or policy.config.latents
+    if latents_path is None:
+        raise UsageError("--latents is required: the run has no latent dataset")
+    dataset = open_dataset(data, "motion", "--data")
+    latent_set = open_dataset(latents_path, "latent", "--latents")
+    check_encodes(latent_set, dataset)
+    clips = list(dataset.iter_clips(REFERENCE_FEATURES, full_precision=True))
+    clip_latents = [np.asarray(latent_set.read_clip(clip.clip_id, ["latent"]).arrays["latent"],
+                               np.float32) for clip in clips]
+    prior_run = None if prior is None else load_run(prior, expect="prior", flag="--prior ")
+    staging = make_staging_dir(out)
+    report = lowlevel_report(policy, clips, clip_latents, staging, prior=prior_run,
+                             episodes_per_clip=episodes, seed=seed)
+    install_staged_dir(staging, out)
+    return report

@@ -66,7 +66,7 @@ from mocapkit.plots.compare import (
 from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.manifest import manifest_sha256
-from mocapkit.train.config import PriorTrainConfig, config_to_dict, replace_config
+from mocapkit.train.config import PriorTrainConfig, key_dict, replace_config
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.run_dir import RunDir
 from mocapkit.train.trainer import train
@@ -155,7 +155,7 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
         return {"data": str(data)}
 
     def bc_key() -> dict:
-        return {"config": config_to_dict(config.bc_config()), "data": manifest_sha256(data)}
+        return {"config": key_dict(config.bc_config()), "data": manifest_sha256(data)}
 
     def run_bc() -> dict[str, str]:
         train_config = config.bc_config()
@@ -173,7 +173,7 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
         return {"latents": str(latents)}
 
     def prior_key() -> dict:
-        return {"config": config_to_dict(config.prior_config(latents)),
+        return {"config": key_dict(config.prior_config(latents)),
                 "latents": manifest_sha256(latents)}
 
     def run_prior() -> dict[str, str]:
@@ -185,7 +185,7 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
         return {"run": str(prior)}
 
     def highlevel_key() -> dict:
-        return {"runs": {path.name: config_to_dict(run_config) for path, run_config in
+        return {"runs": {path.name: key_dict(run_config) for path, run_config in
                          config.highlevel_configs(data).items()},
                 "lowlevel": sha256_file(RunDir(bc).final_checkpoint),
                 "prior": sha256_file(RunDir(prior).final_checkpoint)}
@@ -221,11 +221,11 @@ def stages(config: OfflinePipelineConfig, log: Callable[[str], None] = print) ->
 
 @writes("config.out")
 def run(config: OfflinePipelineConfig, selected: Sequence[str] | None = None,
-        log: Callable[[str], None] = print) -> list[StageOutcome]:
+        log: Callable[[str], None] = print, force: bool = False) -> list[StageOutcome]:
     """Run (or continue) the pipeline in ``config.out``: the ``selected`` stages (default:
-    `DEFAULT_STAGES`)."""
+    `DEFAULT_STAGES`); ``force``: see `runner.run_stages`."""
     return run_stages(Path(config.out), stages(config, log), selected or DEFAULT_STAGES,
-                      log=log)
+                      log=log, force=force)
 
 
 # -- the stages as commands ----------------------------------------------------------------------

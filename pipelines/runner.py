@@ -1,9 +1,11 @@
 """A resumable pipeline: named stages whose finished results are skipped while inputs are unchanged.
 
-Each stage has a *key*: the sha256 of its resolved settings and of the content hashes of its
-inputs (dataset manifests, checkpoints, source files). ``DIR/pipeline.json`` records the key and
+Each stage has a *key*: the sha256 of its resolved settings (`train.config.key_dict`: a setting
+added later and left at its default changes none) and of the content hashes of its inputs
+(dataset manifests, checkpoints, source files). ``DIR/pipeline.json`` records the key and
 outputs of every finished stage; a re-run skips a stage whose key and outputs are unchanged and
-re-runs it (and so everything downstream, whose input hashes then change) otherwise.
+re-runs it (and so everything downstream, whose input hashes then change) otherwise, but only
+with ``force`` while later stages' outputs exist: never is finished work deleted.
 """
 
 from __future__ import annotations
@@ -41,8 +43,13 @@ class StageOutcome:
 
 
 def run_stages(out: Path, stages: Sequence[Stage], selected: Sequence[str] | None = None,
-               log: Callable[[str], None] = print) -> list[StageOutcome]:
-    """Run ``stages`` in order inside ``out`` (restricted to ``selected`` names if given)."""
+               log: Callable[[str], None] = print, force: bool = False) -> list[StageOutcome]:
+    """Run ``stages`` in order inside ``out`` (restricted to ``selected`` names if given).
+
+    A stage whose key changed since it last finished re-runs; while outputs of later stages
+    exist (they were made from its old outputs) that stops with a `UsageError` naming them,
+    unless ``force``: then theirs are moved aside and its own copied aside (it may continue its
+    run), never deleted (`move_aside`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = [stage.name for stage in stages]
@@ -53,7 +60,7 @@ def run_stages(out: Path, stages: Sequence[Stage], selected: Sequence[str] | Non
     state_path = out / STATE_NAME
     state = read_json(state_path) if state_path.is_file() else {"stages": {}}
     outcomes = []
-    for stage in stages:
+    for position, stage in enumerate(stages):
         recorded = state["stages"].get(stage.name)
         if selected and stage.name not in selected:
             outcomes.append(StageOutcome(stage.name, "not selected",
@@ -65,12 +72,53 @@ def run_stages(out: Path, stages: Sequence[Stage], selected: Sequence[str] | Non
             log(f"[{stage.name}] up to date, skipped")
             outcomes.append(StageOutcome(stage.name, "skipped", recorded["outputs"]))
             continue
+        if recorded and recorded["key"] != key:
+            _protect_dependants(state, stage.name, names[position + 1:], force, log)
         log(f"[{stage.name}] running")
         outputs = stage.run()
         state["stages"][stage.name] = {"key": key, "outputs": outputs}
         write_json_atomic(state_path, state)
         outcomes.append(StageOutcome(stage.name, "ran", outputs))
     return outcomes
+
+
+def _protect_dependants(state: dict, name: str, later: Sequence[str], force: bool,
+                        log: Callable[[str], None]) -> None:
+    """Before stage ``name`` re-runs with a changed key: stop while later stages' recorded
+    outputs exist, or with ``force`` move them aside and copy ``name``'s own aside."""
+    def existing(stage: str) -> list[Path]:
+        recorded = state["stages"].get(stage) or {"outputs": {}}
+        return [Path(p) for p in recorded["outputs"].values() if Path(p).exists()]
+
+    dependants = [path for stage in later for path in existing(stage)]
+    if not dependants:
+        return
+    if not force:
+        shown = ", ".join(str(p) for p in dependants[:3]) + (
+            f" and {len(dependants) - 3} more" if len(dependants) > 3 else "")
+        raise UsageError(f"[{name}] its settings or inputs changed: re-running it would replace "
+                         f"what {shown} were made from; pass --force to move the old outputs "
+                         "aside (nothing is deleted) and re-run from there")
+    for path in existing(name):  # the stage may continue its own run (more steps): a copy
+        log(f"[{name}] copied aside: {path} -> {move_aside(path, copy=True)}")
+    for path in dict.fromkeys(dependants):
+        log(f"[{name}] moved aside: {path} -> {move_aside(path)}")
+
+
+def move_aside(path: Path, copy: bool = False) -> Path:
+    """Rename (or ``copy``) ``path`` to a free sibling ``<name>.replaced-<n>``; returns it."""
+    path = Path(path)
+    for n in range(1, 10_000):
+        target = path.with_name(f"{path.name}.replaced-{n}")
+        if not target.exists():
+            if not copy:
+                path.rename(target)
+            elif path.is_dir():
+                shutil.copytree(path, target, symlinks=True)
+            else:
+                shutil.copy2(path, target)
+            return target
+    raise UsageError(f"{path}: too many old copies beside it (.replaced-N); remove some")
 
 
 # -- helpers for stages -------------------------------------------------------------------------

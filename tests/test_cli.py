@@ -17,7 +17,7 @@ from conftest import REPO
 
 runner = CliRunner()
 COMMANDS = ("convert", "merge", "inspect", "validate", "export", "doctor", "train", "encode",
-            "sample", "d4rl", "run", "quickstart", "plot", "compare", "rollout")
+            "sample", "d4rl", "run", "quickstart", "plot", "compare", "rollout", "lowlevel-report")
 
 
 def test_version():

@@ -457,7 +457,9 @@ def test_train_highlevel_on_antmaze_end_to_end(antmaze, tmp_path):
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["samples"] == 60 and metrics["updates"] == 0
     assert metrics["eval_success_rate"] == float(rows[1]["success_rate"])
-    assert [p.name for p in (run / "checkpoints").iterdir()] == ["final.pt"]
+    # the last step checkpoint (with the replay) stays so that --samples can extend the run
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["final.pt",
+                                                                       "step_00000060.pt"]
     assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
     log = read_log(run)
     assert [r["step"] for r in log] == ["30", "60"] and log[-1]["return_mean"]
@@ -556,6 +558,24 @@ def test_resume_after_a_checkpoint_continues_exactly(antmaze, tmp_path, integrat
         assert fractions[0] == 0 and max(fractions[1:3]) > 0 and max(fractions[3:]) > 0
 
 
+def test_resume_with_more_samples_extends_a_finished_run_exactly(antmaze, tmp_path):
+    """Issue 23: the replay's size does not depend on --samples and the finished run keeps its
+    replay, so a 60-sample run extended to 120 is the 120-sample run (the number used to be
+    refused: 'different settings ['samples'])."""
+    bc, prior = antmaze
+    whole, extended = tmp_path / "whole", tmp_path / "extended"
+    train_highlevel_stage(small("antmaze-medium", "options"), bc, prior, whole)
+    train_highlevel_stage(small("antmaze-medium", "options", samples=60), bc, prior, extended)
+    assert load_checkpoint(extended / "checkpoints" / "final.pt")["step"] == 60
+    invoke("train", "highlevel", "--resume", extended, "--samples", 120)
+    assert read_csv(extended / "eval.csv") == read_csv(whole / "eval.csv")
+    expected = load_checkpoint(whole / "checkpoints" / "final.pt")
+    resumed = load_checkpoint(extended / "checkpoints" / "final.pt")
+    for name, tensor in expected["model"].items():
+        torch.testing.assert_close(resumed["model"][name], tensor, rtol=0, atol=0, msg=name)
+    assert resumed["updates"] == expected["updates"]
+
+
 # -- errors ---------------------------------------------------------------------------------------
 def test_provenance_and_usage_errors(antmaze, kitchen, tmp_path):
     bc, prior = antmaze
@@ -590,8 +610,8 @@ def test_provenance_and_usage_errors(antmaze, kitchen, tmp_path):
         assert not (tmp_path / path / "config.json").exists()
     run = tmp_path / "run"
     invoke(*base, "--task", "antmaze-medium", "--lowlevel", bc, "--out", run)
-    changed = invoke("train", "highlevel", "--resume", run, "--samples", 20, code=2)
-    assert "different settings ['samples'" in one_line(changed)
+    changed = invoke("train", "highlevel", "--resume", run, "--seed", 3, code=2)
+    assert "different settings ['seed'" in one_line(changed)
     exists = invoke(*base, "--task", "antmaze-medium", "--lowlevel", bc, "--out", run, code=2)
     assert "exists and is not empty" in one_line(exists)
 

@@ -8,6 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mocapkit.cli.app import app
+from mocapkit.errors import UsageError
 from mocapkit.pipelines import humanoid
 from mocapkit.shards.dataset import Dataset
 from mocapkit.sources.cmu import bundled_clip
@@ -54,11 +55,18 @@ def test_pipeline_runs_every_stage_then_skips_them(source, tmp_path):
 
     longer = humanoid.HumanoidConfig(sources=[str(source)], out=str(out), device="cpu",
                                      **{**TINY, "vae": {**TINY["vae"], "steps": 6}})
-    third = {o.name: o.status for o in humanoid.run(longer, stages, log=lambda line: None)}
+    # more VAE steps: the latents, prior and samples made from the old VAE exist, so the run
+    # stops (issue 23: nothing finished is replaced unasked); --force moves them aside
+    with pytest.raises(UsageError, match=r"\[train_vae\] its settings or inputs changed"):
+        humanoid.run(longer, stages, log=lambda line: None)
+    third = {o.name: o.status for o in humanoid.run(longer, stages, log=lambda line: None,
+                                                     force=True)}
     assert third == {"convert": "skipped", "train_vae": "ran", "encode": "ran",
                      "train_prior": "ran", "sample": "ran", "train_lowlevel": "not selected"}
     rows = (out / "vae" / "log.csv").read_text().splitlines()
     assert rows[-1].startswith("6,")  # the VAE continued from step 4, not from scratch
+    for old in ("vae.replaced-1", "latents.replaced-1", "prior.replaced-1"):
+        assert (out / old).is_dir(), old  # the old outputs kept aside
 
     lowlevel = humanoid.run(longer, ["train_lowlevel"], log=lambda line: None)
     assert lowlevel[-1].status == "ran"

@@ -5,6 +5,7 @@ held-out clips, and the honest tracking evaluation (random starts, falls countin
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -159,3 +160,36 @@ def test_tracking_evaluation_counts_falls_as_missing_reward(clips, latents):
     hold = evaluate_tracking(lambda v: learner.act(v), clips, latents, config.env_config(),
                              layout, episodes=4, seconds=1.5, seed=0)
     assert hold["seconds_to_termination"] > figures["seconds_to_termination"]
+
+
+def test_lowlevel_report_writes_its_figures_pictures_and_motion(clips, tmp_path):
+    from typer.testing import CliRunner
+
+    from mocapkit.cli.app import app
+    from mocapkit.shards.dataset import Dataset
+
+    from cli_helpers import assert_picture
+
+    data, latents = write_datasets(tmp_path, clips)
+    run = tmp_path / "run"
+    train_lowlevel_stage(data, latents, run, tiny_cpu())
+    out = tmp_path / "report"
+    result = CliRunner().invoke(app, ["lowlevel-report", str(run), "--data", str(data),
+                                      "--out", str(out), "--episodes", "2"])
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["per_clip"]) == {"CLIP_A", "CLIP_B"}
+    for figures in report["per_clip"].values():
+        assert figures["episodes"] == 2
+        assert figures["reward_per_step_full"] <= figures["reward_per_step"]
+        assert 0.0 <= figures["completion_rate"] <= 1.0 and figures["mpjpe_cm"] > 0
+    walks = report["random_walks"]["uniform latents"]
+    assert walks["episodes"] == 10 and 0.0 <= walks["fall_rate"] <= 1.0
+    assert len(report["controllability"]) == 2
+    for name in ("tracking.png", "walks.png", "controllability.png"):
+        assert_picture(out / name)
+    motion = Dataset.open(out / "motion")
+    assert len(motion.manifest.clips) == 2 + 10  # each clip tracked, and the walks
+    again = CliRunner().invoke(app, ["lowlevel-report", str(run), "--data", str(data),
+                                     "--out", str(out)])
+    assert again.exit_code == 2 and "exists and is not empty" in again.output

@@ -330,10 +330,15 @@ def test_run_antmaze_end_to_end_and_rerun_skips_finished_stages(minari_root, ant
     again = one_line(invoke(*args))
     assert again.count("up to date, skipped") == 4 and "running" not in again
 
-    # more BC steps: train_bc continues its run (the first 20 steps' log rows are kept), and
-    # everything downstream of the new checkpoint runs again
+    # more BC steps: the latents and the prior made from the old BC exist, so the run stops
+    # (issue 23: nothing finished is replaced unasked); with --force they are moved aside,
+    # train_bc continues its run (the first 20 steps' log rows are kept), and everything
+    # downstream of the new checkpoint runs again
     log_before = read_log(out / "bc")
-    more = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:]))
+    stopped = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:], code=2))
+    assert "[train_bc] its settings or inputs changed" in stopped and "--force" in stopped
+    more = one_line(invoke(*args[:5], "--bc-steps", 30, *args[7:], "--force"))
+    assert (out / "latents.replaced-1").is_dir() and (out / "prior.replaced-1").is_dir()
     assert "[import] up to date" in more and "[train_bc] running" in more
     assert "[encode] running" in more and "[train_prior] running" in more
     log_after = read_log(out / "bc")

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import os
 import re
+import typing
 
 import numpy as np
 import pytest
@@ -434,3 +435,66 @@ def test_a_bad_setting_is_a_usage_error_before_any_work(tmp_path):
                     "--device", "gpu", code=2)
     assert "VAETrainConfig.device = 'gpu'" in one_line(result)
     assert not (tmp_path / "run").exists()
+
+
+# -- upgrades never destroy finished work (issue 23) ---------------------------------------------
+def test_a_setting_added_at_its_default_changes_no_key_and_an_old_run_resumes(tmp_path):
+    from mocapkit.fileio import read_json, write_json_atomic
+    from mocapkit.rl.lowlevel import LowLevelTrainConfig
+    from mocapkit.train.config import key_dict
+
+    @dataclasses.dataclass
+    class Before:
+        steps: int = 10
+        lr: float = 1e-3
+        kind: typing.ClassVar[str] = "toy"
+
+    @dataclasses.dataclass
+    class After(Before):
+        schedule: str = "constant"  # added later, at the behaviour runs had before
+        ADDED_DEFAULTS: typing.ClassVar[dict] = {"schedule": "constant"}
+
+    assert key_dict(After()) == key_dict(Before()) == {"steps": 10, "lr": 1e-3, "kind": "toy"}
+    assert key_dict(After(schedule="cosine"))["schedule"] == "cosine"  # a real change counts
+    # an old low-level run (config.json without today's settings) resumes
+    run = RunDir(tmp_path / "old")
+    config = LowLevelTrainConfig(steps=4, batch_size=2, hidden=8, layers=1, latent_dim=3)
+    run.write_config(config)
+    stored = read_json(run.config_path)
+    for name in LowLevelTrainConfig.ADDED_DEFAULTS:
+        del stored[name]
+    write_json_atomic(run.config_path, stored)
+    run.check_new_or_resumable(run.read_config(LowLevelTrainConfig), resume=True)
+    with pytest.raises(UsageError, match="different settings \\['bc_lead'\\]"):
+        run.check_new_or_resumable(dataclasses.replace(config, bc_lead=3), resume=True)
+
+
+def test_a_changed_stage_with_dependants_stops_and_force_moves_them_aside(tmp_path):
+    from mocapkit.pipelines.runner import Stage, run_stages
+
+    settings = {"a": 1}
+
+    def make(name):
+        def run():
+            path = tmp_path / name
+            path.mkdir(exist_ok=True)
+            (path / "made_with").write_text(str(settings["a"]))
+            return {"out": str(path)}
+        return run
+
+    stages = [Stage("first", lambda: dict(settings), make("first")),
+              Stage("second", lambda: {"first": (tmp_path / "first" / "made_with").read_text()},
+                    make("second"))]
+    assert [o.status for o in run_stages(tmp_path, stages, log=lambda _: None)] == ["ran", "ran"]
+    assert [o.status for o in run_stages(tmp_path, stages, log=lambda _: None)] == [
+        "skipped", "skipped"]
+    settings["a"] = 2
+    with pytest.raises(UsageError, match=r"\[first\] its settings or inputs changed.*second.*"
+                                         r"--force"):
+        run_stages(tmp_path, stages, log=lambda _: None)
+    assert (tmp_path / "second" / "made_with").read_text() == "1"  # nothing touched
+    outcomes = run_stages(tmp_path, stages, log=lambda _: None, force=True)
+    assert [o.status for o in outcomes] == ["ran", "ran"]
+    assert (tmp_path / "first.replaced-1" / "made_with").read_text() == "1"  # a copy
+    assert (tmp_path / "second.replaced-1" / "made_with").read_text() == "1"  # moved
+    assert (tmp_path / "second" / "made_with").read_text() == "2"

@@ -18,7 +18,6 @@ from typing import Any
 from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.errors import UsageError
 from mocapkit.highlevel.integrations import INTEGRATIONS
-from mocapkit.highlevel.replay import ReplayBuffer
 from mocapkit.highlevel.sac import SACConfig
 from mocapkit.highlevel.tasks import check_task_env, task_family
 from mocapkit.train.config import TrainConfig, replace_config
@@ -142,7 +141,10 @@ class HighLevelTrainConfig(TrainConfig):
 
     @property
     def replay_rows(self) -> int:
-        return min(self.replay_size, self.samples)
+        """The replay ring's capacity: ``replay_size`` whatever ``samples`` is (its arrays grow
+        as rows arrive), so that a run extended to more samples holds what a run started with
+        that many would."""
+        return self.replay_size
 
     def eval_points(self) -> list[int]:
         """Samples at which the run evaluates and checkpoints (one environment)."""
@@ -204,9 +206,3 @@ def resolve_highlevel_config(config: HighLevelTrainConfig, lowlevel: TrainedRun
     return dataclasses.replace(config, env_id=env_id, env_kwargs=env_kwargs,
                                observation_dim=observation_dim, history=history,
                                latent_dim=model.latent_dim)
-
-
-def replay_bytes(config: HighLevelTrainConfig) -> int:
-    """RAM of the full replay ring of ``config`` (its O and Z resolved)."""
-    return config.replay_rows * ReplayBuffer.bytes_per_row(config.observation_dim,
-                                                           config.latent_dim)

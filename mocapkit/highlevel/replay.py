@@ -9,8 +9,8 @@ n-step sums by following them forward. An episode's last observation is a row of
 ``final`` (it has no step). Environments write in lock-step, so an
 environment's rows are interleaved with the others'.
 
-The arrays start small and double until they reach ``capacity`` rows (the trainer's
-min(replay size, samples)); after that the oldest rows are overwritten. A row is a *valid*
+The arrays start small and double until they reach ``capacity`` rows (the trainer's replay
+size); after that the oldest rows are overwritten. A row is a *valid*
 transition when it is present, not final, and its next row exists (not the row an environment
 is still acting from); rows whose history or look-ahead reaches past the oldest present row,
 or past the newest written one, are refused by the sampler and redrawn.
@@ -267,9 +267,12 @@ class ReplayBuffer:
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if int(state["capacity"]) != self.capacity:
-            raise ValueError(f"replay of capacity {state['capacity']}, expected "
-                             f"{self.capacity}")
+        stored = int(state["capacity"])
+        # a smaller ring that never wrapped (runs once sized it min(replay, samples)) holds its
+        # rows where this one would
+        if stored != self.capacity and not (stored < self.capacity
+                                            and int(state["written"]) <= stored):
+            raise ValueError(f"replay of capacity {stored}, expected {self.capacity}")
         used = len(state["reward"])
         self._allocate(min(self.capacity, max(INITIAL_ROWS, used)))
         self._grow(used)

@@ -6,7 +6,7 @@ The schedule counts *samples* (environment steps of all ``envs`` environments to
 * the first ``warmup_samples`` act with uniform latents in (-1, 1)^Z and train nothing;
 * after that, after every ``update_every`` samples, ``updates`` gradient steps on batches of
   ``batch_size`` drawn uniformly from the replay (`mocapkit.highlevel.replay`), whose ring
-  grows up to min(``replay_size``, ``samples``) rows;
+  grows up to ``replay_size`` rows;
 * every ``eval_every`` samples and at the end: an evaluation (``eval_episodes`` episodes, the
   policy's deterministic latent tanh(mean), episode i resetting with seed i, the same episodes
   at every point) and a checkpoint. Before it, every training episode is truncated; after it
@@ -17,7 +17,8 @@ The schedule counts *samples* (environment steps of all ``envs`` environments to
 Presets and settings: `mocapkit.highlevel.config`.
 
 Run directory (`mocapkit.train.run_dir`): config.json; checkpoints/step_<samples>.pt (only the
-latest is kept; it alone holds the replay) and final.pt (networks, no replay);
+latest is kept, also beside final.pt; it alone holds the replay, so ``--resume RUN --samples N``
+extends a finished run exactly) and final.pt (networks, no replay);
 log.csv (``step`` = samples; updates, rates, loss terms, training episodes' returns);
 eval.csv (``samples``, ``success_rate``, ``return_mean``, Kitchen ``completed_subtasks_mean``,
 ``episodes``, ``length_mean``); curves.png (evaluation success and return against samples);
@@ -278,11 +279,9 @@ class HighLevelRun:
                  "last_terms": dict(self.last_terms)}
         if not final:
             state["replay"] = self.replay.state_dict()
-        path = self.run.save_checkpoint(state, final=final, keep=1)
-        if final:
-            for old in self.run.step_checkpoints():
-                old.unlink()
-        return path
+        # the latest step checkpoint stays beside final.pt: its replay lets `--resume RUN
+        # --samples N` extend the run exactly
+        return self.run.save_checkpoint(state, final=final, keep=1)
 
     def restore(self) -> Path | None:
         """Load the latest checkpoint (after checking its provenance); returns it (None when
@@ -291,6 +290,14 @@ class HighLevelRun:
         if latest is None:
             return None
         saved = load_checkpoint(latest, self.device)
+        if latest == self.run.final_checkpoint and int(saved["step"]) < self.config.samples:
+            steps = self.run.step_checkpoints()  # extending a finished run: from its replay
+            if not steps or load_checkpoint(steps[-1], self.device)["step"] != saved["step"]:
+                raise UsageError(f"{self.run.path} finished at {saved['step']} samples without "
+                                 "keeping its replay (made by an older mocapkit): it cannot be "
+                                 "extended exactly; start a new run")
+            latest = steps[-1]
+            saved = load_checkpoint(latest, self.device)
         prov.check(saved.get("provenance", {}), self.data.provenance, f"checkpoint {latest}",
                    "the inputs given now")
         self.learner.load_state_dict(saved["model"])
@@ -369,8 +376,10 @@ def _train(state: HighLevelRun, config: HighLevelTrainConfig, run: RunDir) -> di
                 evals.add({"samples": after, "updates": state.updates, **figures})
                 write_curves(run.path / CURVES, evals.rows, f"{config.task}: "
                              f"{config.integration} ({config.preset})")
-                state.checkpoint(final=final)
-                if not final:
+                state.checkpoint(final=False)  # with the replay: `--resume` continues it
+                if final:
+                    state.checkpoint(final=True)
+                else:
                     pause_for_tests("highlevel-checkpointed")
                     state.start_segment()
     finally:

@@ -86,22 +86,31 @@ def draw_root_paths(axes, views: Sequence[MotionView]) -> None:
     axes.legend(fontsize=7)
 
 
-def draw_filmstrip(axes_row: Sequence, view: MotionView) -> None:
-    """One side-view stick figure per axes, at evenly spaced frames of ``view``."""
+def draw_filmstrip(axes_row: Sequence, view: MotionView,
+                   reference: MotionView | None = None) -> None:
+    """One side-view stick figure per axes, at evenly spaced frames of ``view``; with a
+    ``reference``, it is drawn beneath in grey and both are seen from the reference's root and
+    heading (so that the view's drift shows)."""
     parents = skeleton_parents()
     frames = np.linspace(0, len(view.root_position) - 1, len(axes_row)).round().astype(int)
+    frame_of = reference if reference is not None else view
     for axes, frame in zip(axes_row, frames):
-        yaw = float(heading(view.root_quaternion[frame][None])[0])
+        yaw = float(heading(frame_of.root_quaternion[frame][None])[0])
         turn = np.array([[np.cos(yaw), np.sin(yaw)], [-np.sin(yaw), np.cos(yaw)]])
-        root = view.root_position[frame]
-        points = view.body_positions[frame] - root
-        forward = points[:, :2] @ turn.T  # (31, 2): forward, left in the body's heading frame
-        x, z = forward[:, 0], points[:, 2] + root[2]
+        origin = frame_of.root_position[frame]
         generated = view.first_generated is not None and frame >= view.first_generated
-        color = "tab:orange" if generated else "tab:blue"
-        for child, parent in enumerate(parents):
-            px, pz = (0.0, root[2]) if parent < 0 else (x[parent], z[parent])
-            axes.plot([px, x[child]], [pz, z[child]], "-", color=color, linewidth=1.6)
+        figures = [(view, "tab:orange" if generated else "tab:blue", 1.6)]
+        if reference is not None:
+            figures.insert(0, (reference, "0.6", 2.4))
+        for shown, color, width in figures:
+            root = shown.root_position[frame]
+            points = shown.body_positions[frame] - origin
+            forward = points[:, :2] @ turn.T  # (31, 2): forward, left in the heading frame
+            x, z = forward[:, 0], points[:, 2] + origin[2]
+            root_x = float(((root - origin)[:2] @ turn.T)[0])
+            for child, parent in enumerate(parents):
+                px, pz = (root_x, root[2]) if parent < 0 else (x[parent], z[parent])
+                axes.plot([px, x[child]], [pz, z[child]], "-", color=color, linewidth=width)
         axes.axhline(0.0, color="0.5", linewidth=0.8)
         axes.set_xlim(-1.0, 1.0)
         axes.set_ylim(-0.05, 2.0)

@@ -103,6 +103,14 @@ class LowLevelTrainConfig(TrainConfig):
     preset: str | None = None  # the defaults started from: paper | cpu (`LOWLEVEL_PRESETS`)
 
     kind: typing.ClassVar[str] = "lowlevel"
+    ADDED_DEFAULTS: typing.ClassVar[dict[str, Any]] = {
+        "algorithm": "vmpo", "residual_actions": True, "bc_steps": 0, "bc_lead": 2,
+        "preset": None, "eval_episodes": 32, "eval_seconds": 10.0,
+        "ppo": dataclasses.asdict(PPOConfig(unroll=32, epochs=5, minibatches=4, gamma=0.95,
+                                            reward_scale=1.0, init_std=0.1)),
+    }
+    """Settings added with the cpu preset (`train.config.key_dict`): at these values they change
+    no stage key and no resume check, and old runs read them as these."""
     large_work: typing.ClassVar[bool] = False  # small-batch acting: scale out with processes
     step_unit: typing.ClassVar[str] = "V-MPO updates"
 
@@ -161,7 +169,8 @@ LOWLEVEL_PRESETS: dict[str, dict[str, Any]] = {
         "vmpo.gamma": 0.95, "vmpo.unroll": 32,
     },
     "cpu": {
-        "algorithm": "ppo", "batch_size": 64, "hidden": 512, "layers": 2, "lr": 3e-4,
+        "algorithm": "ppo", "batch_size": 64, "hidden": 512, "layers": 2, "lr": 1e-4,
+        "ppo.init_std": 0.2,
         "steps": 20 * 5000, "checkpoint_every": 20 * 50, "eval_every": 20 * 50,
         "residual_actions": True, "bc_steps": 2000,
     },
@@ -169,9 +178,10 @@ LOWLEVEL_PRESETS: dict[str, dict[str, Any]] = {
 """`train lowlevel --preset NAME`: the settings that differ from `LowLevelTrainConfig`'s
 defaults. ``paper``: the paper's public config (V-MPO, 4 x 1024, 160 trajectories x 32 steps
 per update, lr 1e-4, KL bounds eta 0.1 / mu 0.1 / sigma 1e-5, every dual starting at 1.0, gamma
-0.95). ``cpu``: PPO with normalised inputs and actions relative to the current pose on 2 x 512
-ELU networks, 64 humanoids x 32 steps per iteration, 5 epochs of 4 minibatches (the README's
-pilot table)."""
+0.95). ``cpu``: PPO (`tracking_ppo`) with normalised inputs, actions relative to the current
+pose and 2,000 steps of pretraining on reference-following controls, on 2 x 512 ELU networks,
+64 humanoids x 32 steps per iteration, 5 epochs of 4 minibatches, lr 1e-4, initial action std
+0.2 (docs/lowlevel.md: the pilots behind each choice)."""
 
 
 def lowlevel_preset(name: str, **overrides: Any) -> "LowLevelTrainConfig":

@@ -146,6 +146,28 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return data
 
 
+def key_dict(config: Any) -> dict[str, Any]:
+    """`config_to_dict` without the settings added after stage keys were first recorded that
+    are still at the value they were added with (a class's ``ADDED_DEFAULTS``, nested configs
+    too): what pipeline stage keys and resume checks compare, so that a new setting left at its
+    default changes no key. Change such a setting's default later and the old value stays in
+    ``ADDED_DEFAULTS``: runs at the new default then differ, as they should."""
+    return _without_added(config, config_to_dict(config))
+
+
+def _without_added(config: Any, data: dict[str, Any]) -> dict[str, Any]:
+    added = getattr(type(config), "ADDED_DEFAULTS", {})
+    out = {}
+    for name, value in data.items():
+        if name in added and value == added[name]:
+            continue
+        field_value = getattr(config, name, None)
+        if dataclasses.is_dataclass(field_value) and isinstance(value, dict):
+            value = _without_added(field_value, value)
+        out[name] = value
+    return out
+
+
 RENAMED_SETTINGS = {"torch_threads": "threads"}
 """Settings renamed since runs were first written (old name -> new), so old config.json files
 still load."""

@@ -27,15 +27,17 @@ import torch
 from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, is_occupied, read_json, write_json_atomic
 from mocapkit.outputs import check_not_being_written, pause_for_tests
-from mocapkit.train.config import config_from_dict, config_to_dict
+from mocapkit.train.config import config_from_dict, config_to_dict, key_dict
 
 FINAL = "final.pt"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
-RESUMABLE_CHANGES = frozenset({"steps", "checkpoint_every", "log_every", "eval_every",
-                               "keep_checkpoints", "num_workers", "device", "data", "latents",
-                               "threads", "threads_chosen", "torch_threads", "eval_envs"})
+RESUMABLE_CHANGES = frozenset({"steps", "samples", "checkpoint_every", "log_every",
+                               "eval_every", "keep_checkpoints", "num_workers", "device", "data",
+                               "latents", "threads", "threads_chosen", "torch_threads",
+                               "eval_envs"})
 """Settings a resumed run may change without changing its results (input paths included: a
-moved dataset is still checked by its manifest hash, the checkpoint's provenance)."""
+moved dataset is still checked by its manifest hash, the checkpoint's provenance); ``steps``
+and ``samples`` extend a run as if it had been started with the new count."""
 
 
 class RunDir:
@@ -59,8 +61,10 @@ class RunDir:
             return
         if not self.config_path.exists():
             raise UsageError(f"{self.path}: not a run directory (no config.json) to resume")
-        stored = read_json(self.config_path)
-        given = config_to_dict(config)
+        # the stored settings as this version reads them (renamed settings, settings added
+        # since at their legacy or default values), compared without added defaults
+        stored = key_dict(config_from_dict(read_json(self.config_path), type(config)))
+        given = key_dict(config)
         changed = sorted(k for k in set(stored) | set(given)
                          if stored.get(k) != given.get(k) and k not in RESUMABLE_CHANGES)
         if changed:
