@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from mocapkit.errors import MocapkitError, UsageError
-from mocapkit.interrupts import Interrupted, pending, raise_if_pending
+from mocapkit.interrupts import Interrupted, pending
 
 EXIT_OK = 0
 EXIT_REJECTED = 1  # the work ran, but some inputs were rejected or a check failed
@@ -85,7 +85,8 @@ def command(*, writes: bool = False, reads: bool = False) -> Callable[[F], F]:
             outputs.wait_for_locks, dataset.verify_shards, debug = wait, not no_verify, debug_flag
             try:
                 result = func(*args, **kwargs)
-                raise_if_pending()  # the work finished, but the user asked it to stop
+                if pending() is not None:  # the work finished, but the user asked it to stop
+                    raise Interrupted(pending())  # (unless it came as the output went in place)
                 return result
             except (typer.Exit, typer.Abort, typer.TyperException):
                 if pending() is not None:

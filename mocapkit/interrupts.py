@@ -16,12 +16,14 @@ Forked children (worker pools) leave signals to their parent.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
 import sys
 import threading
-from typing import Callable
+import time
+from typing import Callable, Iterator
 
 GRACE_SECONDS = 1.5
 """Seconds between a signal and a forced exit when the command has not stopped by itself."""
@@ -41,24 +43,54 @@ class Interrupted(KeyboardInterrupt):
 
 
 _pending: int | None = None
+_pending_at: float | None = None  # time.monotonic() of the first signal
+_final_at: float | None = None  # when the command's last output started going in place
+_deferring = False
 _wakeup: socket.socket | None = None
 
 
 def _handler(signum: int, frame) -> None:
-    global _pending
+    global _pending, _pending_at
+    if _pending_at is None:
+        _pending_at = time.monotonic()
     _pending = signum
-    raise Interrupted(signum)
+    if not _deferring:
+        raise Interrupted(signum)
 
 
 def raise_if_pending() -> None:
-    """Raise `Interrupted` again if a signal arrived (its first raise may have been lost)."""
+    """Raise `Interrupted` again if a signal arrived (its first raise may have been lost);
+    otherwise work goes on, and a signal interrupts it at once again (after `finishing`)."""
+    global _deferring
     if _pending is not None:
         raise Interrupted(_pending)
+    _deferring = False
 
 
 def pending() -> int | None:
-    """The signal received, if any."""
+    """The signal received, if any, unless it came too late to stop anything (`finishing`)."""
+    if _pending is not None and _final_at is not None and _pending_at >= _final_at:
+        return None
     return _pending
+
+
+@contextlib.contextmanager
+def finishing() -> Iterator[None]:
+    """Put an output in place: raise if a signal is pending, else run the block to its end
+    and count every signal from its start as too late to stop the command, which ends with
+    its own exit code: the output is complete. From the block on a signal is only recorded,
+    until work goes on (the next `raise_if_pending`, which every loop calls, raises it; the
+    watchdog still ends a command that does not stop). `outputs.install_staged_dir` renames a
+    finished output into place inside it."""
+    global _deferring, _final_at
+    raise_if_pending()
+    _deferring = True
+    _final_at = time.monotonic()
+    try:
+        yield
+    except BaseException:
+        _deferring = False
+        raise
 
 
 def _watchdog(reader: socket.socket) -> None:
@@ -133,7 +165,8 @@ def exit_process(code: int) -> None:
             stream.flush()
         except (OSError, ValueError):
             pass
-    os._exit(128 + _pending if _pending is not None else code)
+    signum = pending()
+    os._exit(128 + signum if signum is not None else code)
 
 
 def _reset_in_child() -> None:

@@ -38,7 +38,7 @@ from typing import Callable, Iterator, TypeVar
 
 from mocapkit.errors import UsageError
 from mocapkit.fileio import create_temporary
-from mocapkit.interrupts import add_exit_hook, raise_if_pending
+from mocapkit.interrupts import add_exit_hook, finishing
 
 F = TypeVar("F", bound=Callable)
 
@@ -295,22 +295,24 @@ def pause_for_tests(point: str) -> None:
 def install_staged_dir(staging: Path, output: str | Path) -> None:
     """Move a complete staging folder to ``output``: the old output is renamed aside first
     (``.<name>.old-<pid>``, with an owner file), deleted only once the new one is in place."""
-    raise_if_pending()  # an interrupt that was swallowed must not let a replacement through
     output = Path(output)
-    (staging / OWNER_FILE).unlink(missing_ok=True)
-    old = None
-    if output.exists() or output.is_symlink():
-        old = output.with_name(f".{output.name}.old-{os.getpid()}")
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(output, old)
-        pause_for_tests("between-renames")
-        if old.is_dir():
-            _write_owner(old)
-    os.replace(staging, output)
-    _staging.discard(staging)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink()
+    # an interrupt that was swallowed must not let a replacement through (finishing raises);
+    # one that comes while the output goes in place is too late to stop it: it completes
+    with finishing():
+        (staging / OWNER_FILE).unlink(missing_ok=True)
+        old = None
+        if output.exists() or output.is_symlink():
+            old = output.with_name(f".{output.name}.old-{os.getpid()}")
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(output, old)
+            pause_for_tests("between-renames")
+            if old.is_dir():
+                _write_owner(old)
+        os.replace(staging, output)
+        _staging.discard(staging)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink()
 
 
 def leftovers(output: str | Path) -> tuple[list[Path], list[Path]]:

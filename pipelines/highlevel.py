@@ -30,6 +30,7 @@ from mocapkit.highlevel.config import HighLevelTrainConfig, resolve_highlevel_co
 from mocapkit.highlevel.evaluation import evaluate
 from mocapkit.highlevel.tasks import antmaze_map
 from mocapkit.highlevel.trainer import HighLevelData, build_integration, build_task, fit_highlevel
+from mocapkit.interrupts import raise_if_pending
 from mocapkit.offline.evaluate import check_prior_for
 from mocapkit.outputs import install_staged_dir, make_staging_dir, writes
 from mocapkit.pipelines.representation import input_path
@@ -86,6 +87,7 @@ def train_highlevel_runs(jobs: Sequence[HighLevelJob], workers: int = 1) -> None
         for job in jobs:
             train_highlevel_stage(*job)
         return
+    raise_if_pending()  # and from here a signal interrupts the waiting at once
     context = multiprocessing.get_context("spawn")
     waiting, running = list(jobs), {}  # running: process -> the end of its result pipe
     try:

@@ -179,8 +179,8 @@ def _leaf_commands():
 
 def test_one_flag_vocabulary():
     """Same long name = same type and default (required options aside) in every command; one
-    short alias = one long name; every flag used by several commands has a row in the README's
-    flag table."""
+    short alias = one long name; every flag used by several commands has a row in the flag
+    table (docs/flags.md, linked from the README)."""
     from collections import defaultdict
 
     from typer.core import TyperArgument
@@ -200,10 +200,10 @@ def test_one_flag_vocabulary():
     assert {k: v for k, v in types.items() if len(v) > 1} == {}
     assert {k: v for k, v in defaults.items() if len(v) > 1} == {}
     assert {k: v for k, v in shorts.items() if len(v) > 1} == {}
-    readme = (REPO / "README.md").read_text()
+    vocabulary = (REPO / "docs" / "flags.md").read_text()  # linked from the README
     shared = sorted(name for name, paths in users.items() if len(paths) > 1)
-    missing = [name for name in shared if f"| `{name}" not in readme]
-    assert not missing, f"flags shared by several commands without a README row: {missing}"
+    missing = [name for name in shared if f"| `{name}" not in vocabulary]
+    assert not missing, f"flags shared by several commands without a docs/flags.md row: {missing}"
 
 
 def test_every_command_has_a_readme_row_and_help_keeps_its_placeholders():

@@ -9,8 +9,9 @@ import json
 
 import numpy as np
 import pytest
+import test_vmpo
 import torch
-from test_vmpo import write_datasets
+from test_vmpo import LATENT_DIM, write_datasets
 
 from mocapkit.envs.physics import joint_targets_to_controls
 from mocapkit.envs.tracking import TrackingEnv
@@ -26,24 +27,11 @@ from mocapkit.rl.lowlevel import (
 from mocapkit.rl.policy import load_lowlevel
 from mocapkit.rl.rollout import evaluate_tracking, observation_vector
 from mocapkit.rl.tracking_ppo import TrackingPPOCollector, TrackingPPOLearner
-from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.trainer import train
 
 from cli_helpers import read_log
 
-LATENT_DIM = 4
-
-
-@pytest.fixture(scope="module")
-def clips():
-    return [synthetic_clip("CLIP_A", 60, seed=1), synthetic_clip("CLIP_B", 70, seed=2)]
-
-
-@pytest.fixture(scope="module")
-def latents(clips):
-    rng = np.random.default_rng(0)
-    return [np.tanh(rng.normal(size=(clip.num_frames, LATENT_DIM))).astype(np.float32)
-            for clip in clips]
+clips, latents = test_vmpo.clips, test_vmpo.latents  # the same module-scoped fixtures
 
 
 def tiny_cpu(**overrides):

@@ -54,7 +54,13 @@ from mocapkit.envs.antgoal import (
 from mocapkit.errors import UsageError
 from mocapkit.fileio import read_json
 from mocapkit.rl.env_state import EnvStateCheckpoint
-from mocapkit.rl.ppo import PPOConfig, PPOLearner, gae, gaussian_log_prob
+from mocapkit.rl.ppo import (
+    IterationMinibatches,
+    PPOConfig,
+    PPOLearner,
+    gae,
+    gaussian_log_prob,
+)
 from mocapkit.train.config import TrainConfig
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.loop import train_loop
@@ -193,15 +199,19 @@ def build_learner(config: AntGoalTrainConfig) -> PPOLearner:
 
 
 # -- rollouts -----------------------------------------------------------------------------------
-class GoalRolloutCollector(EnvStateCheckpoint):
-    """Serves `PPOLearner` minibatches: at the first loop step of every iteration it steps the
-    ants ``unroll`` times with the current policy (noise from (seed, iteration, rank)), computes
-    GAE, then updates the input normaliser; the iteration's minibatches follow in an order
-    from (seed, iteration, epoch, rank)."""
+class GoalRolloutCollector(EnvStateCheckpoint, IterationMinibatches):
+    """Serves `PPOLearner` minibatches (`IterationMinibatches.sample`): at the first loop step
+    of every iteration it steps the ants ``unroll`` times with the current policy (noise from
+    (seed, iteration, rank)), computes GAE, then updates the input normaliser; the iteration's
+    minibatches follow in an order from (seed, iteration, epoch, rank)."""
+
+    shuffle_stream = SHUFFLE_STREAM
 
     def __init__(self, env: AntGoalEnv, learner: PPOLearner, config: AntGoalTrainConfig,
                  rank: int = 0, device: torch.device | None = None):
         self.env, self.learner, self.config = env, learner, config
+        self.ppo, self.seed, self.samples_per_iteration = (config.ppo, config.seed,
+                                                           config.samples_per_iteration)
         self.rank, self.device = rank, device or torch.device("cpu")
         self.observations = env.reset()
         self.flat: dict[str, Tensor] = {}
@@ -217,20 +227,6 @@ class GoalRolloutCollector(EnvStateCheckpoint):
         obs = torch.from_numpy(observations).to(self.device)
         return self.learner.normalizer(goal_features(obs[:, :OBSERVATION_SIZE],
                                                      obs[:, OBSERVATION_SIZE:])).cpu()
-
-    def sample(self, step: int) -> dict[str, Tensor]:
-        ppo = self.config.ppo
-        iteration, within = divmod(step, ppo.steps_per_iteration)
-        epoch, minibatch = divmod(within, ppo.minibatches)
-        if within == 0:
-            self._collect(iteration)
-        if minibatch == 0:
-            generator = torch.Generator().manual_seed(
-                stream_seed(self.config.seed, SHUFFLE_STREAM, iteration, epoch, self.rank))
-            self.order = torch.randperm(self.config.samples_per_iteration, generator=generator)
-        size = self.config.samples_per_iteration // ppo.minibatches
-        rows = self.order[minibatch * size:(minibatch + 1) * size]
-        return {name: value[rows] for name, value in self.flat.items()}
 
     @torch.no_grad()
     def _collect(self, iteration: int) -> None:

@@ -25,6 +25,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from mocapkit.train.sampling import stream_seed
+
 
 @dataclass
 class PPOConfig:
@@ -175,3 +177,36 @@ def ppo_loss(mean: Tensor, std: Tensor, values: Tensor, batch: dict[str, Tensor]
             "value_loss": value_loss.detach(), "entropy": entropy.detach(),
             "approx_kl": approx_kl, "clip_fraction": clip_fraction,
             "action_std": std.detach().mean()}
+
+
+class IterationMinibatches:
+    """What a PPO rollout collector shares: ``sample(step)`` (a `train_loop` batch source
+    through `callable_batches`) collects an iteration at its first loop step
+    (``_collect(iteration)`` fills ``flat``: (samples_per_iteration, ...) tensors) and serves
+    ``epochs x minibatches`` minibatches of it, in an order from (seed, ``shuffle_stream``,
+    iteration, epoch, rank). Subclasses set ``ppo``, ``seed``, ``rank``, ``shuffle_stream`` and
+    ``samples_per_iteration``."""
+
+    ppo: PPOConfig
+    seed: int
+    rank: int
+    shuffle_stream: int
+    samples_per_iteration: int
+    flat: dict[str, Tensor]
+    order: Tensor
+
+    def _collect(self, iteration: int) -> None:
+        raise NotImplementedError
+
+    def sample(self, step: int) -> dict[str, Tensor]:
+        iteration, within = divmod(step, self.ppo.steps_per_iteration)
+        epoch, minibatch = divmod(within, self.ppo.minibatches)
+        if within == 0:
+            self._collect(iteration)
+        if minibatch == 0:
+            generator = torch.Generator().manual_seed(
+                stream_seed(self.seed, self.shuffle_stream, iteration, epoch, self.rank))
+            self.order = torch.randperm(self.samples_per_iteration, generator=generator)
+        size = self.samples_per_iteration // self.ppo.minibatches
+        rows = self.order[minibatch * size:(minibatch + 1) * size]
+        return {name: value[rows] for name, value in self.flat.items()}

@@ -34,7 +34,15 @@ from mocapkit.envs.tracking import TrackingEnv
 from mocapkit.kinematics import v2020
 from mocapkit.rl.env_state import EnvStateCheckpoint
 from mocapkit.rl.networks import LatentPolicy, ObservationLayout, PolicyOutput
-from mocapkit.rl.ppo import PPOConfig, RunningNorm, gae, gaussian_log_prob, mlp, ppo_loss
+from mocapkit.rl.ppo import (
+    IterationMinibatches,
+    PPOConfig,
+    RunningNorm,
+    gae,
+    gaussian_log_prob,
+    mlp,
+    ppo_loss,
+)
 from mocapkit.rl.rollout import observation_vector
 from mocapkit.train.sampling import stream_seed
 
@@ -124,48 +132,34 @@ class TrackingPPOLearner(nn.Module):
         return ppo_loss(mean, std, self.values(batch["value_inputs"]), batch, self.config)
 
 
-class TrackingPPOCollector(EnvStateCheckpoint):
-    """Serves `TrackingPPOLearner` minibatches: at the first loop step of every iteration it
-    steps the humanoids ``ppo.unroll`` times with the current policy (noise from (seed,
-    iteration, rank)), computes GAE on the summed reward, then updates the normalisers; the
-    iteration's minibatches follow in an order from (seed, iteration, epoch, rank)."""
+class TrackingPPOCollector(EnvStateCheckpoint, IterationMinibatches):
+    """Serves `TrackingPPOLearner` minibatches (`IterationMinibatches.sample`): at the first
+    loop step of every iteration it steps the humanoids ``ppo.unroll`` times with the current
+    policy (noise from (seed, iteration, rank)), computes GAE on the summed reward, then updates
+    the normalisers; the iteration's minibatches follow in an order from (seed, iteration,
+    epoch, rank)."""
+
+    shuffle_stream = SHUFFLE_STREAM
 
     def __init__(self, env: TrackingEnv, learner: TrackingPPOLearner, layout: ObservationLayout,
                  config: PPOConfig, seed: int, rank: int = 0,
                  device: torch.device = torch.device("cpu")):
-        self.env, self.learner, self.layout, self.config = env, learner, layout, config
+        self.env, self.learner, self.layout, self.ppo = env, learner, layout, config
         self.seed, self.rank, self.device = seed, rank, device
+        self.samples_per_iteration = env.num_envs * config.unroll
         self.observations = observation_vector(env.reset(), layout)
         self.flat: dict[str, Tensor] = {}
         self.order = torch.empty(0, dtype=torch.long)
         self._reset_counters()
-
-    @property
-    def samples_per_iteration(self) -> int:
-        return self.env.num_envs * self.config.unroll
 
     def _reset_counters(self) -> None:
         self.stepping_s = self.inference_s = 0.0
         self.iterations = self.episodes = self.episode_steps = self.steps_seen = 0
         self.episode_return = self.reward_sum = 0.0
 
-    def sample(self, step: int) -> dict[str, Tensor]:
-        ppo = self.config
-        iteration, within = divmod(step, ppo.steps_per_iteration)
-        epoch, minibatch = divmod(within, ppo.minibatches)
-        if within == 0:
-            self._collect(iteration)
-        if minibatch == 0:
-            generator = torch.Generator().manual_seed(
-                stream_seed(self.seed, SHUFFLE_STREAM, iteration, epoch, self.rank))
-            self.order = torch.randperm(self.samples_per_iteration, generator=generator)
-        size = self.samples_per_iteration // ppo.minibatches
-        rows = self.order[minibatch * size:(minibatch + 1) * size]
-        return {name: value[rows] for name, value in self.flat.items()}
-
     @torch.no_grad()
     def _collect(self, iteration: int) -> None:
-        env, learner, ppo, device = self.env, self.learner, self.config, self.device
+        env, learner, ppo, device = self.env, self.learner, self.ppo, self.device
         steps, envs = ppo.unroll, env.num_envs
         generator = torch.Generator().manual_seed(
             stream_seed(self.seed, ROLLOUT_STREAM, iteration, self.rank))
