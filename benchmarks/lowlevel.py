@@ -9,7 +9,11 @@ policy inference (acting) and learning (the loss, backward and Adam: the loop's 
 The baseline is the environment stepped with random actions, resets included.
 
 Clips are synthetic (`mocapkit.sources.synthetic`) unless ``--data`` names a motion dataset.
-Usage: ``python benchmarks/lowlevel.py [--envs 16] [--updates 20] [--sizes 256,1024] [--json]``.
+With ``--processes N`` (default 2) the cpu preset (PPO, 2 x 512, 64 humanoids per process) is
+also timed in one process and in N gloo DDP processes (``one_process_samples_per_s``,
+``two_process_samples_per_s``, ``process_speedup``: the issue's target is >= 1.8x on 2 cores).
+Usage: ``python benchmarks/lowlevel.py [--envs 16] [--updates 20] [--sizes 256,1024]
+[--processes 2] [--json]``.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import torch
 from mocapkit.clip import Clip
 from mocapkit.envs.references import REFERENCE_FEATURES
 from mocapkit.envs.tracking import TrackingEnv
-from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel
+from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel, lowlevel_preset
 from mocapkit.shards.dataset import Dataset
 from mocapkit.sources.synthetic import synthetic_clip
 from mocapkit.train.distributed import DistContext, resolve_device
@@ -79,6 +83,41 @@ def training_figures(clips: list[Clip], latents: list[np.ndarray], config: LowLe
             "updates_timed": len(rows)}
 
 
+def _ddp_worker(rank: int, world_size: int, port: int, out: str, config: LowLevelTrainConfig,
+                clips: list[Clip], latents: list[np.ndarray]) -> None:
+    import os
+
+    from mocapkit.train.distributed import setup_distributed, teardown_distributed
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    ctx = setup_distributed("cpu")
+    run = RunDir(out)
+    fit_lowlevel(prepare_run(run, config, False, ctx), LowLevelData(clips, latents), run, ctx)
+    teardown_distributed()
+
+
+def processes_samples_per_s(clips: list[Clip], latents: list[np.ndarray],
+                            config: LowLevelTrainConfig, processes: int, warmup: int) -> float:
+    """Environment samples/s of ``processes`` gloo DDP processes together (rank 0's log rows
+    after ``warmup`` steps, times the number of processes: the ranks step in lockstep)."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with tempfile.TemporaryDirectory() as workdir:
+        out = str(Path(workdir) / "run")
+        mp.spawn(_ddp_worker, args=(processes, port, out, config, clips, latents),
+                 nprocs=processes, join=True)
+        with open(RunDir(out).log_path, newline="") as handle:
+            rows = [r for r in csv.DictReader(handle) if int(r["step"]) > warmup]
+    return processes * float(np.mean([float(r["samples_per_s"]) for r in rows]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", type=int, default=16, help="humanoids (trajectories/update)")
@@ -92,6 +131,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
                         help="where the networks run (the environment is always on CPU)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--processes", type=int, default=2,
+                        help="also time the cpu preset (PPO, 2 x 512) in 1 and this many gloo "
+                             "processes (0: skip)")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -112,6 +154,17 @@ def main() -> None:
                                      for k, v in figures.items()}
         result[f"mlp_4x{hidden}"]["vs_env_alone"] = round(
             figures["env_samples_per_s"] / result["env_alone_sps"], 3)
+    if args.processes:
+        steps = 20 * (args.warmup + args.updates)  # PPO iterations of 20 minibatch steps
+        cpu = lowlevel_preset("cpu", steps=steps, latent_dim=LATENT_DIM, log_every=20,
+                              checkpoint_every=10**9, eval_every=0, device="cpu",
+                              eval_envs=args.clips, threads=1, bc_steps=0)
+        one = processes_samples_per_s(clips, latents, cpu, 1, 20 * args.warmup)
+        many = processes_samples_per_s(clips, latents, cpu, args.processes, 20 * args.warmup)
+        result.update({"one_process_samples_per_s": round(one, 1),
+                       f"{'two' if args.processes == 2 else args.processes}_process_samples_per_s":
+                           round(many, 1),
+                       "process_speedup": round(many / one, 3)})
     result.update(num_envs=args.envs, unroll=base.vmpo.unroll, torch_threads=args.threads,
                   device=args.device,
                   clips="synthetic" if args.data is None else args.data)
@@ -130,6 +183,12 @@ def main() -> None:
                   f"{row['stepping_s']:>10.3f}{row['inference_s']:>11.3f}"
                   f"{row['learning_s']:>10.3f}{row['other_s']:>8.3f}")
     print("target: >= 1,000 env samples/s per core end to end with 4x256 networks")
+    if args.processes:
+        key = next(k for k in result if k.endswith("_process_samples_per_s")
+                   and not k.startswith("one"))
+        print(f"cpu preset (PPO 2x512, 64 envs per process): 1 process "
+              f"{result['one_process_samples_per_s']:.0f} samples/s, {args.processes} processes "
+              f"{result[key]:.0f} ({result['process_speedup']:.2f}x; target >= 1.8x)")
 
 
 if __name__ == "__main__":
