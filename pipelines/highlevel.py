@@ -95,7 +95,8 @@ def train_highlevel_runs(jobs: Sequence[HighLevelJob], workers: int = 1) -> None
             while waiting and len(running) < workers:
                 receive, send = context.Pipe(duplex=False)
                 process = context.Process(target=_worker, args=(waiting.pop(0), os.getpid(),
-                                                                send), daemon=True)
+                                                                send, process_settings()),
+                                          daemon=True)
                 process.start()
                 send.close()
                 running[process] = receive
@@ -128,11 +129,31 @@ def _received(receive) -> BaseException | None:
         return MocapkitError(f"a train_highlevel worker failed: {error}")
 
 
-def _worker(job: HighLevelJob, parent_pid: int, send) -> None:
-    """A worker process of `train_highlevel_runs`: one run, handling SIGINT / SIGTERM as a
-    command does, progress as lines (bars from several processes would garble a terminal);
-    its error, if any, goes back through ``send``."""
+def process_settings() -> dict[str, bool]:
+    """The command's process-wide settings (`--wait`, `--no-verify`), which a spawned worker
+    does not inherit: `train_highlevel_runs` hands them to each (`apply_process_settings`)."""
+    from mocapkit import outputs
+    from mocapkit.shards import dataset
+
+    return {"wait_for_locks": outputs.wait_for_locks, "verify_shards": dataset.verify_shards}
+
+
+def apply_process_settings(settings: dict[str, bool]) -> None:
+    from mocapkit import outputs
+    from mocapkit.shards import dataset
+
+    outputs.wait_for_locks = settings["wait_for_locks"]
+    dataset.verify_shards = settings["verify_shards"]
+
+
+def _worker(job: HighLevelJob, parent_pid: int, send, settings: dict[str, bool]) -> None:
+    """A worker process of `train_highlevel_runs`: one run, with the parent's ``settings``
+    (`process_settings`), handling SIGINT / SIGTERM as a command does, progress as lines (bars
+    from several processes would garble a terminal); its error, if any, goes back through
+    ``send``."""
     from mocapkit import interrupts, progress
+
+    apply_process_settings(settings)
 
     if sys.platform.startswith("linux"):
         import ctypes

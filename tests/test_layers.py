@@ -97,3 +97,34 @@ def test_imports_only_look_down():
             if theirs is not None and theirs > own:
                 upward.append(f"{module} -> {imported}")
     assert not upward, "imports that look up:\n" + "\n".join(sorted(set(upward)))
+
+
+def test_no_module_cycles():
+    """No two modules import each other, directly or round a longer loop, function-level
+    imports included (a package's ``__init__`` importing its own modules aside)."""
+    modules = module_names()
+    graph: dict[str, set[str]] = {}
+    for module, path in modules.items():
+        targets = set()
+        for imported in imports_of(path, module):
+            target = imported
+            while target not in modules and "." in target:
+                target = target.rpartition(".")[0]
+            if target in modules and target != module and not module.startswith(target + "."):
+                targets.add(target)
+        graph[module] = targets
+    cycles, state = [], {}
+
+    def visit(module: str, stack: list[str]) -> None:
+        state[module] = "open"
+        for target in sorted(graph[module]):
+            if state.get(target) == "open":
+                cycles.append(" -> ".join(stack[stack.index(target):] + [target]))
+            elif target not in state:
+                visit(target, stack + [target])
+        state[module] = "done"
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)

@@ -113,7 +113,6 @@ class Plain:
 
     prior: LatentPrior | None = None
     temperature = 1.0
-    name = "none"
     critic_extra = 0  # extra critic inputs X
 
     def __init__(self, envs: int, latent_dim: int, history: int = 64):
@@ -176,7 +175,6 @@ def _base_batch(replay: ReplayBuffer, serial: np.ndarray, history: int, reward: 
 class Explore(Plain):
     """See the module docstring."""
 
-    name = "explore"
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, eps: float, anneal: int,
                  rate: float, context: int, temperature: float):
@@ -229,7 +227,6 @@ class Explore(Plain):
 class Regularize(Plain):
     """See the module docstring."""
 
-    name = "regularize"
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, delta: float,
                  anneal: int, context: int):
@@ -292,7 +289,6 @@ class Regularize(Plain):
 class Options(Plain):
     """See the module docstring."""
 
-    name = "options"
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, length: int,
                  context: int = 1, temperature: float = 0.0):

@@ -22,6 +22,12 @@ def gaussian_kl(mean: Tensor, std: Tensor) -> Tensor:
     return 0.5 * (mean.square() + std.square() - 1.0) - torch.log(std)
 
 
+def gaussian_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """log N(actions; mean, diag(std^2)) summed over the last axis (the RL policies')."""
+    return (-0.5 * ((actions - mean) / std).square() - torch.log(std)
+            - 0.5 * math.log(2.0 * math.pi)).sum(-1)
+
+
 def inverse_softplus(value: float) -> float:
     """The raw parameter x with softplus(x) = ``value`` (> 0)."""
     return math.log(math.expm1(value))

@@ -18,17 +18,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
-from mocapkit import provenance as prov
-from mocapkit.errors import InputError, ProvenanceError, UsageError
+from mocapkit.errors import InputError, UsageError
 from mocapkit.fileio import write_json_atomic
 from mocapkit.offline.envs import env_family
 from mocapkit.offline.models import OfflineBC
-from mocapkit.offline.rollout import (
+from mocapkit.offline.rollout import (  # check_prior_for: re-exported for its callers
     STATE_INFOS,
     AntMazeStarts,
     PriorLatents,
     ReenactmentLatents,
     RolloutResult,
+    check_prior_for,
     numpy_policy,
     rollout,
 )
@@ -53,28 +53,6 @@ def env_spec_of(dataset: Dataset) -> tuple[str, dict[str, Any]]:
     if spec.get("max_episode_steps"):
         kwargs["max_episode_steps"] = int(spec["max_episode_steps"])
     return str(spec["id"]), kwargs
-
-
-def check_prior_for(prior, policy) -> None:
-    """`ProvenanceError` unless the prior run was trained on latents of this policy's encoder
-    (its checkpoints record the encoder checkpoint's sha256); UsageError for a non-prior run."""
-    from mocapkit.models.prior import LatentPrior
-
-    prior_run, policy_run = prior.run, policy.run
-    if not isinstance(prior.model, LatentPrior):
-        raise UsageError(f"--prior {prior_run} is a {type(prior.config).kind} run, not a prior")
-    recorded = prior.provenance.get(prov.ENCODER_CHECKPOINT)
-    if not recorded:
-        raise ProvenanceError(f"prior {prior_run} records no encoder checkpoint: cannot tell "
-                              f"whether it models the latents of {policy_run}")
-    prov.check({prov.ENCODER_CHECKPOINT: recorded},
-               {prov.ENCODER_CHECKPOINT: policy.checkpoint_sha256},
-               f"prior {prior_run}", f"policy {policy_run} (train the prior on "
-               f"`mocapkit encode --model {policy_run}` latents)")
-    if prior.model.config.latent_dim != policy.model.config.latent_dim:
-        raise ProvenanceError(f"prior {prior_run} models {prior.model.config.latent_dim}-d "
-                              f"latents, policy {policy_run} uses "
-                              f"{policy.model.config.latent_dim}-d ones")
 
 
 def evaluate(policy: TrainedRun, prior: TrainedRun | None = None, episodes: int = 10,

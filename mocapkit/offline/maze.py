@@ -194,12 +194,6 @@ def start_and_goal_cells(maze_map: MazeMap) -> tuple[list[tuple[int, int]],
     return resets + both, goals + both
 
 
-def maze_text(maze_map: MazeMap) -> str:
-    """A gymnasium-robotics map as maze-file text (``#``, ``.``, ``r``, ``g``, ``c``)."""
-    codes = {1: "#", 0: ".", "r": "r", "g": "g", "c": "c"}
-    return "\n".join("".join(codes[cell] for cell in row) for row in maze_map) + "\n"
-
-
 # -- geometry and planning --------------------------------------------------------------------
 class MazeGrid:
     """Cells <-> MuJoCo XY exactly as gymnasium-robotics' ``Maze`` (cell centres at

@@ -23,10 +23,34 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from mocapkit import provenance as prov
+from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.offline.envs import env_family, make_env
 
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 LatentSource = Callable[[int, int, np.ndarray], np.ndarray]
+
+
+def check_prior_for(prior, policy) -> None:
+    """`ProvenanceError` unless the prior run was trained on latents of this policy's encoder
+    (its checkpoints record the encoder checkpoint's sha256); UsageError for a non-prior run."""
+    from mocapkit.models.prior import LatentPrior
+
+    prior_run, policy_run = prior.run, policy.run
+    if not isinstance(prior.model, LatentPrior):
+        raise UsageError(f"--prior {prior_run} is a {type(prior.config).kind} run, not a prior")
+    recorded = prior.provenance.get(prov.ENCODER_CHECKPOINT)
+    if not recorded:
+        raise ProvenanceError(f"prior {prior_run} records no encoder checkpoint: cannot tell "
+                              f"whether it models the latents of {policy_run}")
+    prov.check({prov.ENCODER_CHECKPOINT: recorded},
+               {prov.ENCODER_CHECKPOINT: policy.checkpoint_sha256},
+               f"prior {prior_run}", f"policy {policy_run} (train the prior on "
+               f"`mocapkit encode --model {policy_run}` latents)")
+    if prior.model.config.latent_dim != policy.model.config.latent_dim:
+        raise ProvenanceError(f"prior {prior_run} models {prior.model.config.latent_dim}-d "
+                              f"latents, policy {policy_run} uses "
+                              f"{policy.model.config.latent_dim}-d ones")
 
 
 @dataclass
@@ -210,8 +234,6 @@ class TrainedActor:
 
     def __init__(self, policy, prior=None, seed: int = 0, temperature: float = 1.0,
                  max_episodes: int = 1, device: str | torch.device = "cpu"):
-        from mocapkit.offline.evaluate import check_prior_for
-
         config = policy.model.config
         self.history = config.history
         self.policy = numpy_policy(policy.model, device)

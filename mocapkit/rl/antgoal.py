@@ -25,7 +25,7 @@ metrics add the same with N(0, 0.2^2) action noise (what Minari's collection app
 ``continuing_*``: ``eval_goals`` episodes of 2 x ``eval_steps`` (1,000) steps with that noise
 and a new goal on each success (`evaluate_continuing`: how many collection episodes a flip
 would spoil). The best policy by evaluation success (then fewest flips) is kept in RUN/best/
-(`goal_policy.export_policy`).
+(`export_policy`).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from mocapkit.envs.antgoal import (
     evaluation_goals,
 )
 from mocapkit.errors import UsageError
-from mocapkit.fileio import read_json
+from mocapkit.fileio import read_json, write_json_atomic
 from mocapkit.rl.env_state import EnvStateCheckpoint
 from mocapkit.rl.ppo import (
     IterationMinibatches,
@@ -61,7 +61,7 @@ from mocapkit.rl.ppo import (
     gae,
     gaussian_log_prob,
 )
-from mocapkit.train.config import TrainConfig
+from mocapkit.train.config import TrainConfig, config_to_dict
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.loop import train_loop
 from mocapkit.train.run_dir import RunDir, load_checkpoint
@@ -72,7 +72,9 @@ FEATURE_SIZE = 35
 ENV_STREAM, ROLLOUT_STREAM, SHUFFLE_STREAM = 2, 3, 4
 """`stream_seed` keys: goals, action noise, minibatch order."""
 BEST_DIR = "best"
-"""RUN/best/: the best evaluated policy so far (`goal_policy.export_policy` layout)."""
+"""RUN/best/: the best evaluated policy so far (`export_policy` layout)."""
+POLICY_FILE = "policy.pt"
+"""A policy directory's weights (`export_policy`; `goal_policy` loads them)."""
 NOISY_EVAL_STD = 0.2
 """Action noise of the final noisy evaluation (Minari's collection)."""
 
@@ -319,6 +321,22 @@ def evaluate_actor(actor: GoalActor, config: AntGoalTrainConfig, action_noise: f
                                   action_noise=action_noise, noise_seed=config.eval_seed)
 
 
+def export_policy(actor: GoalActor, config: AntGoalTrainConfig, out: str | Path,
+                  metrics: dict[str, Any] | None = None, command: str | None = None) -> Path:
+    """Write a policy directory (`goal_policy` module docstring: policy.pt, config.json,
+    metrics.json, command.txt) for ``actor``; returns it."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {name: value.detach().cpu().clone() for name, value in actor.state_dict().items()}
+    torch.save(state, out / POLICY_FILE)
+    write_json_atomic(out / "config.json", config_to_dict(config))
+    if metrics is not None:
+        write_json_atomic(out / "metrics.json", metrics)
+    if command is not None:
+        (out / "command.txt").write_text(command.rstrip() + "\n")
+    return out
+
+
 # -- training -----------------------------------------------------------------------------------
 @dataclass
 class AntGoalData:
@@ -337,8 +355,6 @@ def fit_antgoal(config: AntGoalTrainConfig, data: AntGoalData, run: RunDir, ctx:
     metrics (rank 0; {} elsewhere): the final policy's success_rate, mean_steps_to_goal, ...,
     their ``noisy_`` versions under N(0, 0.2^2) action noise, ``continuing_*`` and the best
     evaluated policy's as ``best_*``; writes RUN/best/ and RUN/curves.png."""
-    from mocapkit.rl.goal_policy import export_policy
-
     if ctx.is_main and data.command:
         with open(run.path / "commands.txt", "a") as handle:
             handle.write(data.command.rstrip() + "\n")

@@ -20,18 +20,19 @@ import torch
 
 from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE
 from mocapkit.errors import InputError, UsageError
-from mocapkit.fileio import read_json, sha256_file, write_json_atomic
+from mocapkit.fileio import read_json, sha256_file
 from mocapkit.rl.antgoal import (
+    POLICY_FILE,
     AntGoalTrainConfig,
     GoalActor,
     build_learner,
+    export_policy,
     goal_features_numpy,
 )
-from mocapkit.train.config import config_from_dict, config_to_dict
+from mocapkit.train.config import config_from_dict
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 from mocapkit.train.trainer import TrainedRun
 
-POLICY_FILE = "policy.pt"
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "assets" / "antgoal"
 
 
@@ -109,21 +110,6 @@ class GoalReachingPolicy(TrainedRun):
     @property
     def action_size(self) -> int:
         return ACTION_SIZE
-
-
-def export_policy(actor: GoalActor, config: AntGoalTrainConfig, out: str | Path,
-                  metrics: dict[str, Any] | None = None, command: str | None = None) -> Path:
-    """Write a policy directory (module docstring) for ``actor``; returns it."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    state = {name: value.detach().cpu().clone() for name, value in actor.state_dict().items()}
-    torch.save(state, out / POLICY_FILE)
-    write_json_atomic(out / "config.json", config_to_dict(config))
-    if metrics is not None:
-        write_json_atomic(out / "metrics.json", metrics)
-    if command is not None:
-        (out / "command.txt").write_text(command.rstrip() + "\n")
-    return out
 
 
 def ship_policy(run: str | Path, out: str | Path) -> dict[str, Any]:

@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from mocapkit.models.losses import gaussian_log_prob
 from mocapkit.train.sampling import stream_seed
 
 
@@ -124,12 +125,6 @@ class GaussianPolicy(nn.Module):
 
     def forward(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
         return self.mean(inputs), self.log_std.exp()
-
-
-def gaussian_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """log N(actions; mean, diag(std^2)) summed over the last axis."""
-    return (-0.5 * ((actions - mean) / std).square() - torch.log(std)
-            - 0.5 * math.log(2.0 * math.pi)).sum(-1)
 
 
 class PPOLearner(nn.Module):

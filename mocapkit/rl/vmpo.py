@@ -37,7 +37,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from mocapkit.checks import above, at_least, between, check_fields
-from mocapkit.models.losses import inverse_softplus
+from mocapkit.models.losses import gaussian_log_prob, inverse_softplus
 
 DUAL_FLOOR = 1e-8
 
@@ -131,12 +131,6 @@ def bootstrapped_returns(rewards: Tensor, values: Tensor, terminated: Tensor, tr
         running = rewards[t] + gamma * keep[t] * following
         returns[t] = running
     return returns
-
-
-def gaussian_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
-    """log N(actions; mean, diag(std^2)) summed over the last axis."""
-    return (-0.5 * ((actions - mean) / std).square() - torch.log(std)
-            - 0.5 * math.log(2.0 * math.pi)).sum(-1)
 
 
 # -- the learner -------------------------------------------------------------------------------
