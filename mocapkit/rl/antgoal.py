@@ -30,7 +30,6 @@ would spoil). The best policy by evaluation success (then fewest flips) is kept 
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 import typing
@@ -52,7 +51,7 @@ from mocapkit.envs.antgoal import (
     evaluation_goals,
 )
 from mocapkit.errors import UsageError
-from mocapkit.fileio import read_json, write_json_atomic
+from mocapkit.fileio import atomic_path, read_json, write_json_atomic
 from mocapkit.rl.env_state import EnvStateCheckpoint
 from mocapkit.rl.ppo import (
     IterationMinibatches,
@@ -62,6 +61,7 @@ from mocapkit.rl.ppo import (
     gaussian_log_prob,
 )
 from mocapkit.train.config import TrainConfig, config_to_dict
+from mocapkit.train.curves import read_log
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.loop import train_loop
 from mocapkit.train.run_dir import RunDir, load_checkpoint
@@ -426,43 +426,34 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
 
 
 # -- learning curves ----------------------------------------------------------------------------
-def read_log(run: RunDir) -> list[dict[str, float]]:
-    """log.csv's rows as floats (empty cells NaN)."""
-    if not run.log_path.exists():
-        return []
-    with open(run.log_path, newline="") as handle:
-        return [{k: float(v) if v not in ("", None) else float("nan") for k, v in row.items()}
-                for row in csv.DictReader(handle)]
-
-
-def write_curves(run: RunDir, config: AntGoalTrainConfig) -> Path | None:
+def write_curves(run: RunDir, config: AntGoalTrainConfig) -> Path:
     """RUN/curves.png: evaluation success rate and training reward per step against env
-    samples (None, with a message, when matplotlib is not installed)."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed: no curves.png (pip install matplotlib)")
-        return None
-    rows = read_log(run)
-    samples = np.array([r["step"] * config.samples_per_step for r in rows]) / 1e6
-    figure, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    evaluated = [(s, r["val_success_rate"]) for s, r in zip(samples, rows)
-                 if not math.isnan(r.get("val_success_rate", float("nan")))]
+    samples (matplotlib's Agg canvas, written atomically)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    columns = read_log(run.log_path) if run.log_path.exists() else {}
+    per_step = config.samples_per_step / 1e6
+    figure = Figure(figsize=(7, 6))
+    FigureCanvasAgg(figure)
+    top, bottom = figure.subplots(2, 1, sharex=True)
+    evaluated = columns.get("val_success_rate", [])
     if evaluated:
-        xs, ys = zip(*evaluated)
-        top.plot(xs, 100 * np.asarray(ys), marker="o")
+        steps, rates = zip(*evaluated)
+        top.plot(np.asarray(steps) * per_step, 100 * np.asarray(rates), marker="o")
     top.axhline(80, color="grey", linestyle="--", linewidth=0.8)
     top.set_ylabel(f"eval success (%)\n{config.eval_goals} goals, 0.45 m, {config.eval_steps} "
                    "steps")
     top.set_ylim(0, 100)
-    bottom.plot(samples, [r.get("train_reward_per_step", float("nan")) for r in rows])
+    reward = columns.get("train_reward_per_step", [])
+    if reward:
+        steps, values = zip(*reward)
+        bottom.plot(np.asarray(steps) * per_step, values)
     bottom.set_ylabel("training reward per step")
     bottom.set_xlabel("environment samples (millions)")
     figure.suptitle(f"train antgoal: {run.path.name}")
     figure.tight_layout()
     path = run.path / "curves.png"
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=100)
     return path
