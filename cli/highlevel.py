@@ -14,8 +14,9 @@ from mocapkit.errors import UsageError
 
 @command(writes=True, reads=True)
 def train_highlevel(
-    task: str = typer.Option(None, "--task", help="antmaze-medium | antmaze-large (the "
-                             "low level's dataset's evaluation maze) | kitchen."),
+    task: str = typer.Option(None, "--task", help="antmaze-umaze (from cell (3, 1) round the "
+                             "U to (1, 1)) | antmaze-medium | antmaze-large (the low level's "
+                             "dataset's evaluation maze) | kitchen."),
     lowlevel: Path = typer.Option(None, "--lowlevel", help="The frozen low level: a `train "
                                   "bc` RUN (its deterministic action for the latent)."),
     prior: Path = typer.Option(None, "--prior", help="A `train prior` RUN on the low level's "

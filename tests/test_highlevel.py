@@ -746,3 +746,22 @@ def test_spawned_workers_get_the_commands_wait_and_no_verify(tmp_path, monkeypat
         process.join(60)
         seen[name] = json.loads(path.read_text())
     assert seen == {"default": [False, True], "handed": [True, False]}
+
+
+def test_the_umaze_task_goes_round_the_u():
+    """Issue 28: antmaze-umaze starts at cell (3, 1) and aims at (1, 1), whatever the U-maze
+    data's own evaluation cells (a straight line from (1, 3) to (3, 3))."""
+    from mocapkit.highlevel.tasks import antmaze_task, maze_shape, task_env_kwargs, task_family
+    from mocapkit.offline.maze import builtin_maze
+
+    maze = builtin_maze("umaze", "diverse")
+    assert maze_shape(maze.env_id, {}) == (5, 5) and task_family("antmaze-umaze") == "antmaze"
+    assert antmaze_task(maze.env_id, {"maze_map": maze.eval_map}) == "antmaze-umaze"
+    kwargs = task_env_kwargs("antmaze-umaze", maze.env_id, {"maze_map": maze.eval_map})
+    cells = {cell: (r, c) for r, row in enumerate(kwargs["maze_map"])
+             for c, cell in enumerate(row) if cell in ("r", "g")}
+    assert cells == {"r": (3, 1), "g": (1, 1)}
+    walls = [[cell == 1 for cell in row] for row in kwargs["maze_map"]]
+    assert walls == [[cell == 1 for cell in row] for row in maze.eval_map]
+    medium = builtin_maze("medium", "diverse")
+    assert task_env_kwargs("antmaze-medium", medium.env_id, {"x": 1}) == {"x": 1}

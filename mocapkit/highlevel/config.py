@@ -19,7 +19,7 @@ from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.errors import UsageError
 from mocapkit.highlevel.integrations import INTEGRATIONS
 from mocapkit.highlevel.sac import SACConfig
-from mocapkit.highlevel.tasks import check_task_env, task_family
+from mocapkit.highlevel.tasks import check_task_env, task_env_kwargs, task_family
 from mocapkit.train.config import TrainConfig, replace_config
 from mocapkit.train.trainer import TrainedRun
 
@@ -194,6 +194,7 @@ def resolve_highlevel_config(config: HighLevelTrainConfig, lowlevel: TrainedRun
                              "environment to learn in")
         env_id, env_kwargs = env_spec_of(open_offline(bc.data))
     check_task_env(config.task, env_id, env_kwargs)
+    env_kwargs = task_env_kwargs(config.task, env_id, env_kwargs)
     model = bc.model
     observation_dim = model.observation_dim + (4 if family == "antmaze" else 0)
     history = 1 if family == "antmaze" else model.history

@@ -5,10 +5,11 @@ needs per step: its observation features (E, O) float32 (the policy sees the las
 stacked, oldest first; at an episode's start the first repeats), the reward, termination,
 truncation, ``success`` and completed subtasks.
 
-* ``antmaze-medium`` / ``antmaze-large`` (`AntMazeTask`): gymnasium-robotics AntMaze v4 built
-  from the low level's dataset's evaluation spec (``eval_env_spec``, else its ``env_spec``:
-  `mocapkit.offline.evaluate.env_spec_of`). The low level (a ``train bc`` run) sees its
-  ``observation`` (27: the ant without its XY) stack; the high level sees O = 31: the
+* ``antmaze-umaze`` / ``antmaze-medium`` / ``antmaze-large`` (`AntMazeTask`): gymnasium-robotics
+  AntMaze v4 built from the low level's dataset's evaluation spec (``eval_env_spec``, else its
+  ``env_spec``: `mocapkit.offline.evaluate.env_spec_of`); antmaze-umaze starts at cell (3, 1)
+  and aims at (1, 1), round the U (`TASK_EVALUATION_CELLS`). The low level (a ``train bc``
+  run) sees its ``observation`` (27: the ant without its XY) stack; the high level sees O = 31: the
   observation, the ant's XY (``achieved_goal``) and the goal (``desired_goal``). Reward
   -||desired_goal - achieved_goal|| (m) of the reached observation (the env's own dense reward
   would be exp(-d)); ``success`` as the env reports it (``info["success"]``).
@@ -36,10 +37,14 @@ import torch
 from mocapkit.errors import UsageError
 from mocapkit.offline.envs import env_family, make_env
 
-TASKS = ("antmaze-medium", "antmaze-large", "kitchen")
+TASKS = ("antmaze-umaze", "antmaze-medium", "antmaze-large", "kitchen")
 GYM_PREFIX = "gym:"
-MAZE_SHAPES = {"antmaze-medium": (8, 8), "antmaze-large": (9, 12)}
-"""Rows x columns of each task's maze (gymnasium-robotics' medium and large maps)."""
+MAZE_SHAPES = {"antmaze-umaze": (5, 5), "antmaze-medium": (8, 8), "antmaze-large": (9, 12)}
+"""Rows x columns of each task's maze (gymnasium-robotics' U, medium and large maps)."""
+TASK_EVALUATION_CELLS = {"antmaze-umaze": ((3, 1), (1, 1))}
+"""(start, goal) cells a task evaluates between, in place of the dataset's evaluation cells:
+antmaze-umaze goes round the U (the U-maze data's own evaluation cells, (1, 3) -> (3, 3), are a
+two-cell straight line)."""
 MAZE_CELL = 4.0  # m: AntMaze's maze_size_scaling
 ANTMAZE_XY, ANTMAZE_GOAL = slice(27, 29), slice(29, 31)
 """Where `AntMazeTask.features` holds the ant's XY and the goal."""
@@ -60,8 +65,8 @@ def maze_shape(env_id: str, env_kwargs: dict[str, Any]) -> tuple[int, int] | Non
     maze = env_kwargs.get("maze_map")
     if maze is not None:
         return len(maze), len(maze[0])
-    parts = env_id.split("_")
-    return {"Medium": MAZE_SHAPES["antmaze-medium"],
+    parts = env_id.split("-")[0].split("_")  # AntMaze_UMaze-v4, AntMaze_Medium_Diverse_GR-v4
+    return {"UMaze": MAZE_SHAPES["antmaze-umaze"], "Medium": MAZE_SHAPES["antmaze-medium"],
             "Large": MAZE_SHAPES["antmaze-large"]}.get(parts[1] if len(parts) > 1 else "")
 
 
@@ -71,9 +76,8 @@ def antmaze_task(env_id: str, env_kwargs: dict[str, Any]) -> str:
     for task, task_shape in MAZE_SHAPES.items():
         if shape == task_shape:
             return task
-    raise UsageError(f"{env_id}: a {shape} maze has no high-level task (antmaze-medium is "
-                     f"{MAZE_SHAPES['antmaze-medium']}, antmaze-large "
-                     f"{MAZE_SHAPES['antmaze-large']})")
+    known = ", ".join(f"{task} is {task_shape}" for task, task_shape in MAZE_SHAPES.items())
+    raise UsageError(f"{env_id}: a {shape} maze has no high-level task ({known})")
 
 
 def antmaze_map(env_id: str, env_kwargs: dict[str, Any]) -> list:
@@ -85,6 +89,17 @@ def antmaze_map(env_id: str, env_kwargs: dict[str, Any]) -> list:
     import gymnasium_robotics  # noqa: F401  (registers the AntMaze ids)
 
     return gymnasium.spec(env_id).kwargs["maze_map"]
+
+
+def task_env_kwargs(task: str, env_id: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``env_kwargs`` of the environment ``task`` learns and evaluates in: for a task with
+    `TASK_EVALUATION_CELLS`, the maze with its start and goal there."""
+    if task not in TASK_EVALUATION_CELLS:
+        return dict(env_kwargs)
+    from mocapkit.offline.maze import with_cells
+
+    start, goal = TASK_EVALUATION_CELLS[task]
+    return {**env_kwargs, "maze_map": with_cells(antmaze_map(env_id, env_kwargs), start, goal)}
 
 
 def check_task_env(task: str, env_id: str, env_kwargs: dict[str, Any]) -> None:

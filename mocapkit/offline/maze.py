@@ -92,17 +92,17 @@ def builtin_maze(name: str, mode: str) -> AntMaze:
     base = {"umaze": maps.U_MAZE, "medium": maps.MEDIUM_MAZE, "large": maps.LARGE_MAZE}[name]
     if name == "umaze":
         env_id = "AntMaze_UMaze-v4"
-        maze_map = _with_cells(base, *_UMAZE_PLAY_CELLS) if mode == "play" else base
+        maze_map = with_cells(base, *_UMAZE_PLAY_CELLS) if mode == "play" else base
     else:
         title = name.capitalize()
         env_id = f"AntMaze_{title}_Diverse_GR-v4" if mode == "diverse" else f"AntMaze_{title}-v4"
         maze_map = getattr(maps, f"{name.upper()}_MAZE_DIVERSE_GR") if mode == "diverse" \
             else base
     return AntMaze(name, mode, env_id, copy.deepcopy(maze_map),
-                   _with_cells(base, *_EVAL_CELLS[name]))
+                   with_cells(base, *_EVAL_CELLS[name]))
 
 
-def _with_cells(base: MazeMap, reset: tuple[int, int], goal: tuple[int, int]) -> MazeMap:
+def with_cells(base: MazeMap, reset: tuple[int, int], goal: tuple[int, int]) -> MazeMap:
     """``base`` with only free and wall cells, plus an ``r`` at ``reset`` and a ``g`` at
     ``goal``."""
     maze_map: MazeMap = [[1 if cell == 1 else 0 for cell in row] for row in base]
