@@ -172,13 +172,13 @@ def exit_process(code: int) -> None:
 def _reset_in_child() -> None:
     """After fork: the parent handles signals and ends its workers (SIGINT ignored, SIGTERM
     default, no wakeup fd)."""
-    global _wakeup, _pending
+    global _wakeup, _pending, _pending_at, _final_at, _deferring
     if _wakeup is None:
         return
     signal.set_wakeup_fd(-1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _wakeup, _pending = None, None
+    _wakeup, _pending, _pending_at, _final_at, _deferring = None, None, None, None, False
 
 
 os.register_at_fork(after_in_child=_reset_in_child)
