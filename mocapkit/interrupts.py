@@ -69,9 +69,9 @@ def raise_if_pending() -> None:
 
 def pending() -> int | None:
     """The signal received, if any, unless it came too late to stop anything (`finishing`)."""
-    if _pending is not None and _final_at is not None and _pending_at >= _final_at:
-        return None
-    return _pending
+    if _pending is None or _final_at is None or _pending_at is None:
+        return _pending
+    return None if _pending_at >= _final_at else _pending
 
 
 @contextlib.contextmanager
@@ -153,7 +153,9 @@ def exit_process(code: int) -> None:
     import atexit
 
     def record(signum: int, frame) -> None:
-        global _pending
+        global _pending, _pending_at
+        if _pending_at is None:
+            _pending_at = time.monotonic()
         _pending = signum
 
     for signum in SIGNALS:

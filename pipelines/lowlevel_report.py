@@ -4,7 +4,8 @@
   and over the full lengths, completion, time to the first termination, MPJPE.
 - **A filmstrip** of the simulated humanoid (blue) over its reference (grey) from the first
   frame of each clip, both in the reference's heading frame, so drift shows.
-- **Random walks** (the paper's Fig. 9): episodes from a standing start driven by latents drawn
+- **Random walks** (the paper's Fig. 9): episodes from a standing start (the first frame of a
+  walking clip where --data has one, held still) driven by latents drawn
   uniformly in (-1, 1)^d at every step, and, with a prior, by latents it samples; the XY
   offset input is 0 (paper C.3) and nothing terminates them but a fall (root below
   `FALL_HEIGHT`).
@@ -221,17 +222,20 @@ def lowlevel_report(policy: LowLevelPolicy, clips: Sequence[Clip],
                 for clip, latent in zip(clips, latents)}
     tracked = track_clip_start(policy, clips, latents, FILMSTRIP_SECONDS)
     _filmstrip_figure(tracked, clips, out / "tracking.png")
-    walked = {"uniform latents": latent_walks(policy, clips[0], latents[0], walks, WALK_SECONDS,
+    # walks start from, and controllability looks at, a walking clip where there is one
+    k = next((i for i, clip in enumerate(clips) if "walk" in clip.clip_id.lower()), 0)
+    walk, walk_latent = clips[k], latents[k]
+    walked = {"uniform latents": latent_walks(policy, walk, walk_latent, walks, WALK_SECONDS,
                                               seed)}
     if prior is not None:
-        walked["prior samples"] = latent_walks(policy, clips[0], latents[0], walks,
-                                               WALK_SECONDS, seed,
-                                               latents_of=_prior_latents(prior, latents[0]))
+        walked["prior samples"] = latent_walks(policy, walk, walk_latent, walks, WALK_SECONDS,
+                                               seed, latents_of=_prior_latents(prior,
+                                                                               walk_latent))
     _path_figure(walked, out / "walks.png")
-    middle = clips[0].num_frames // 2
-    states = {"standing": controllability(policy, clips[0], latents[0], 0, pairs, seed),
-              f"{clips[0].clip_id} at {middle * clips[0].dt:.1f} s":
-                  controllability(policy, clips[0], latents[0], middle, pairs, seed)}
+    middle = walk.num_frames // 2
+    states = {"standing": controllability(policy, walk, walk_latent, 0, pairs, seed),
+              f"{walk.clip_id} at {middle * walk.dt:.1f} s":
+                  controllability(policy, walk, walk_latent, middle, pairs, seed)}
     _controllability_figure(states, out / "controllability.png")
     episodes = [dataclasses.replace(e, label=f"{e.label}_tracked") for e in tracked] + [
         dataclasses.replace(e, label=f"{kind.split()[0]}_{e.label}")
