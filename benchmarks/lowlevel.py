@@ -100,8 +100,8 @@ def _ddp_worker(rank: int, world_size: int, port: int, out: str, config: LowLeve
 
 def processes_samples_per_s(clips: list[Clip], latents: list[np.ndarray],
                             config: LowLevelTrainConfig, processes: int, warmup: int) -> float:
-    """Environment samples/s of ``processes`` gloo DDP processes together (rank 0's log rows
-    after ``warmup`` steps, times the number of processes: the ranks step in lockstep)."""
+    """Environment samples/s of ``processes`` gloo DDP processes together: rank 0's log rows
+    after ``warmup`` steps (their samples_per_s already counts every rank's samples)."""
     import socket
 
     import torch.multiprocessing as mp
@@ -115,7 +115,7 @@ def processes_samples_per_s(clips: list[Clip], latents: list[np.ndarray],
                  nprocs=processes, join=True)
         with open(RunDir(out).log_path, newline="") as handle:
             rows = [r for r in csv.DictReader(handle) if int(r["step"]) > warmup]
-    return processes * float(np.mean([float(r["samples_per_s"]) for r in rows]))
+    return float(np.mean([float(r["samples_per_s"]) for r in rows]))
 
 
 def main() -> None:
