@@ -251,7 +251,7 @@ def fit_lowlevel(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, c
             **{f"zero_action_{k}": v for k, v in zero.items() if k != "episodes"}}
 
 
-class ClipStartEvaluation:
+class LowLevelEvaluation:
     """A learner's policy mean (``self(learner)``; the last result is ``latest``) or any actor
     (`actor`), evaluated two ways: one episode from the first frame of every training clip
     (`rollout.evaluate_from_clip_starts`: ``reward_per_step``, ``episode_length``, ...), and
@@ -284,7 +284,7 @@ class ClipStartEvaluation:
 
 
 def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: DistContext
-             ) -> tuple[VMPOLearner | TrackingPPOLearner, LoopResult, ClipStartEvaluation]:
+             ) -> tuple[VMPOLearner | TrackingPPOLearner, LoopResult, LowLevelEvaluation]:
     """The RL training of `fit_lowlevel`: this process's environments and collector, then
     `vmpo.update` steps (or PPO minibatch steps, ``algorithm`` ppo) through the shared loop
     (with exact resume of the environments). Returns the learner, the loop's result and the
@@ -295,7 +295,7 @@ def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: 
     learner, layout = build_learner(config)
     env = TrackingEnv(data.clips, config.batch_size, config.env_config(), latents=data.latents,
                       seed=stream_seed(config.seed, ENV_STREAM, ctx.rank))
-    evaluate = ClipStartEvaluation(config, data, layout, ctx.device)
+    evaluate = LowLevelEvaluation(config, data, layout, ctx.device)
     validate = evaluate if config.eval_every else None
     if isinstance(learner, TrackingPPOLearner):
         if config.bc_steps and run.latest_checkpoint() is None:  # a fresh run: pretrain
