@@ -104,8 +104,10 @@ def test_same_seed_same_numbers_and_exact_resume(clips, latents, tmp_path):
     run("c", steps=4)  # stops at an iteration boundary (checkpoint at 4)
     (tmp_path / "c" / "checkpoints" / "final.pt").unlink()
     resumed = run("c", resume=True)
-    losses = [[row["loss"] for row in read_log(tmp_path / name)] for name in "abc"]
-    assert losses[0] == losses[1] == losses[2]
+    run("d", steps=4)  # a finished run, extended with more steps (issue 23)
+    run("d", resume=True)
+    losses = [[row["loss"] for row in read_log(tmp_path / name)] for name in "abcd"]
+    assert losses[0] == losses[1] == losses[2] == losses[3]
     assert resumed["eval_tracking_reward_per_step"] == first["eval_tracking_reward_per_step"]
     assert first["env_samples"] == 2 * config.batch_size * config.ppo.unroll
     for key in ("tracking_reward_per_step", "tracking_reward_per_step_full",
