@@ -57,6 +57,7 @@ from mocapkit.rl.ppo import (
     IterationMinibatches,
     PPOConfig,
     PPOLearner,
+    check_whole_iterations,
     gae,
     gaussian_log_prob,
 )
@@ -173,15 +174,7 @@ class AntGoalTrainConfig(TrainConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         check_fields(self, eval_goals=at_least(0), eval_steps=at_least(1))
-        per = self.ppo.steps_per_iteration
-        samples = self.batch_size * self.ppo.unroll
-        if samples % self.ppo.minibatches:
-            raise UsageError(f"--envs x unroll ({samples}) must divide into "
-                             f"{self.ppo.minibatches} minibatches")
-        for name in ("steps", "checkpoint_every", "eval_every"):
-            if getattr(self, name) % per:
-                raise UsageError(f"{name} ({getattr(self, name)}) must be a whole number of PPO "
-                                 f"iterations ({per} steps each)")
+        check_whole_iterations(self, self.ppo, self.batch_size)
 
     @property
     def samples_per_iteration(self) -> int:

@@ -37,7 +37,7 @@ from mocapkit.envs.tracking import (
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 from mocapkit.rl.networks import ComicPolicy, LatentPolicy, ObservationLayout, ValueNetwork
-from mocapkit.rl.ppo import PPOConfig
+from mocapkit.rl.ppo import PPOConfig, check_whole_iterations
 from mocapkit.rl.rollout import RolloutCollector, evaluate_from_clip_starts, evaluate_tracking
 from mocapkit.rl.tracking_ppo import (
     TrackingPPOCollector,
@@ -131,18 +131,7 @@ class LowLevelTrainConfig(TrainConfig):
         if self.algorithm == "ppo":
             if self.policy != "vmpo-latent":
                 raise UsageError("--policy-kind comic trains with V-MPO only (--preset paper)")
-            if (self.batch_size * self.ppo.unroll) % self.ppo.minibatches:
-                raise UsageError(f"--envs x --unroll ({self.batch_size} x {self.ppo.unroll}) "
-                                 f"must split into {self.ppo.minibatches} minibatches")
-            per = self.ppo.steps_per_iteration
-            for name in ("steps", "checkpoint_every", "eval_every"):
-                if getattr(self, name) % per:
-                    raise UsageError(f"--{name.replace('_', '-')} must be a multiple of "
-                                     f"{per} (PPO minibatch steps per iteration)")
-
-    @property
-    def unroll(self) -> int:
-        return self.ppo.unroll if self.algorithm == "ppo" else self.vmpo.unroll
+            check_whole_iterations(self, self.ppo, self.batch_size)
 
     @property
     def samples_per_step(self) -> float:

@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from mocapkit.errors import UsageError
 from mocapkit.models.losses import gaussian_log_prob
 from mocapkit.train.sampling import stream_seed
 
@@ -49,6 +50,22 @@ class PPOConfig:
     @property
     def steps_per_iteration(self) -> int:
         return self.epochs * self.minibatches
+
+
+def check_whole_iterations(config, ppo: PPOConfig, envs: int) -> None:
+    """`UsageError` unless an iteration's samples (``envs`` x ``ppo.unroll``) split into
+    ``ppo.minibatches`` minibatches and ``config``'s ``steps``, ``checkpoint_every`` and
+    ``eval_every`` are whole iterations (``ppo.steps_per_iteration`` loop steps each): a
+    checkpoint then always lies between iterations, where a run resumes exactly."""
+    samples = envs * ppo.unroll
+    if samples % ppo.minibatches:
+        raise UsageError(f"--envs x --unroll ({envs} x {ppo.unroll}) must split into "
+                         f"{ppo.minibatches} minibatches")
+    per = ppo.steps_per_iteration
+    for name in ("steps", "checkpoint_every", "eval_every"):
+        if getattr(config, name) % per:
+            raise UsageError(f"{name} ({getattr(config, name)}) must be a multiple of {per}: "
+                             f"whole PPO iterations of {per} minibatch steps")
 
 
 def gae(rewards: Tensor, values: Tensor, terminated: Tensor, truncated: Tensor,
