@@ -26,6 +26,13 @@ from mocapkit.train.distributed import DistContext
 from mocapkit.train.trainer import train
 
 
+def clip_latents_of(latent_set, clips) -> list[np.ndarray]:
+    """The ``latent`` feature (T_c, d) float32 of every clip of ``clips`` in ``latent_set``
+    (which `check_encodes` their dataset)."""
+    return [np.asarray(latent_set.read_clip(clip.clip_id, ["latent"]).arrays["latent"],
+                       np.float32) for clip in clips]
+
+
 @writes("out")
 def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, out: str | Path,
                          config: LowLevelTrainConfig, resume: bool = False, *,
@@ -51,8 +58,7 @@ def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, ou
             raise UsageError(f"--latents {latents_path} has latents of size {dim}, the run was "
                              f"configured for {config.latent_dim}")
         config = dataclasses.replace(config, latent_dim=dim)
-        clip_latents = [np.asarray(latent_set.read_clip(clip.clip_id, ["latent"])
-                                   .arrays["latent"], np.float32) for clip in clips]
+        clip_latents = clip_latents_of(latent_set, clips)
         record.update(provenance_of_latents(latent_set))
     config = dataclasses.replace(config, data=str(data_path),
                                  latents=None if latents_path is None else str(latents_path))
@@ -107,8 +113,7 @@ def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
     latent_set = open_dataset(latents_path, "latent", "--latents")
     check_encodes(latent_set, dataset)
     clips = list(dataset.iter_clips(REFERENCE_FEATURES, full_precision=True))
-    clip_latents = [np.asarray(latent_set.read_clip(clip.clip_id, ["latent"]).arrays["latent"],
-                               np.float32) for clip in clips]
+    clip_latents = clip_latents_of(latent_set, clips)
     prior_run = None if prior is None else load_run(prior, expect="prior", flag="--prior ")
     staging = make_staging_dir(out)
     report = lowlevel_report(policy, clips, clip_latents, staging, prior=prior_run,
