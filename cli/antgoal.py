@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
 from pathlib import Path
 
 import typer
@@ -19,8 +18,6 @@ from mocapkit.cli.train import (
     resolve_run,
     run_trainer,
 )
-
-DEFAULT_SAMPLES = 30_000_000
 
 
 @command(writes=True)
@@ -72,46 +69,23 @@ def train_antgoal(
 
     Example: mocapkit train antgoal --out runs/antgoal --samples 6000000
     """
-    from mocapkit.rl.antgoal import AntGoalData, AntGoalTrainConfig, train_antgoal
-    from mocapkit.runs import load_run
-    from mocapkit.train.config import replace_config
-    from mocapkit.train.run_dir import RunDir
+    from mocapkit.pipelines.antgoal import antgoal_config, command_line, train_antgoal_stage
 
     run, resumed = resolve_run(out, resume)
-    base = RunDir(run).read_config(AntGoalTrainConfig) if resumed else AntGoalTrainConfig()
-    ppo = replace_config(base.ppo, unroll=unroll, epochs=epochs, minibatches=minibatches,
-                         hidden=hidden, layers=layers)
-    task = replace_config(base.task, flip_penalty=flip_penalty, flip_up_z=flip_up_z)
-    per = ppo.steps_per_iteration
-    per_iteration = (envs or base.batch_size) * ppo.unroll
-
-    def whole(value: int | None, default: int | None) -> int | None:
-        """Loop steps of the whole iterations nearest ``value`` samples (None: keep)."""
-        value = value if value is not None else (None if resumed else default)
-        return None if value is None else max(1, round(value / per_iteration)) * per
-
-    total = samples if samples is not None else (None if resumed else DEFAULT_SAMPLES)
-    config = replace_config(
-        base, ppo=ppo, task=task, batch_size=envs, lr=lr, seed=seed, device=device,
-        steps=None if total is None else -(-int(total) // per_iteration) * per,
-        eval_every=whole(eval_every, 1_000_000), checkpoint_every=whole(checkpoint_every, 250_000),
-        log_every=None if resumed else 5 * per, eval_goals=eval_goals, eval_steps=eval_steps,
-        init_from=str(init_from.resolve()) if init_from is not None else None,
-        keep_checkpoints=keep_checkpoints, threads=threads)
-    given = {"--out": out, "--resume": resume, "--samples": samples, "--seed": seed,
-             "--envs": envs, "--lr": lr, "--device": device, "--unroll": unroll,
-             "--epochs": epochs, "--minibatches": minibatches, "--hidden": hidden,
-             "--layers": layers, "--eval-every": eval_every,
-             "--checkpoint-every": checkpoint_every, "--eval-goals": eval_goals,
-             "--eval-steps": eval_steps, "--init-from": init_from,
-             "--flip-penalty": flip_penalty, "--flip-up-z": flip_up_z,
-             "--keep-checkpoints": keep_checkpoints, "--threads": threads}
-    command = shlex.join(["mocapkit", "train", "antgoal"] + [
-        str(part) for flag, value in given.items() if value is not None
-        for part in (flag, f"{value:g}" if isinstance(value, float) else value)])
-    # a warm-started run's provenance names its start, also when it is resumed
-    start = (load_run(config.init_from, expect="antgoal", flag="--init-from ")
-             if config.init_from else None)
-    data = AntGoalData(init_from=start, command=command)
-    run_trainer(lambda ctx: train_antgoal(config, run, resume=resumed, data=data, ctx=ctx), run,
+    config = antgoal_config(
+        run, resumed, samples=samples, eval_every=eval_every, checkpoint_every=checkpoint_every,
+        ppo={"unroll": unroll, "epochs": epochs, "minibatches": minibatches, "hidden": hidden,
+             "layers": layers},
+        task={"flip_penalty": flip_penalty, "flip_up_z": flip_up_z}, init_from=init_from,
+        batch_size=envs, lr=lr, seed=seed, device=device, eval_goals=eval_goals,
+        eval_steps=eval_steps, keep_checkpoints=keep_checkpoints, threads=threads)
+    command = command_line({
+        "--out": out, "--resume": resume, "--samples": samples, "--seed": seed, "--envs": envs,
+        "--lr": lr, "--device": device, "--unroll": unroll, "--epochs": epochs,
+        "--minibatches": minibatches, "--hidden": hidden, "--layers": layers,
+        "--eval-every": eval_every, "--checkpoint-every": checkpoint_every,
+        "--eval-goals": eval_goals, "--eval-steps": eval_steps, "--init-from": init_from,
+        "--flip-penalty": flip_penalty, "--flip-up-z": flip_up_z,
+        "--keep-checkpoints": keep_checkpoints, "--threads": threads})
+    run_trainer(lambda ctx: train_antgoal_stage(config, run, resumed, command, ctx=ctx), run,
                 config.device)

@@ -328,57 +328,46 @@ _HL_WORKERS = typer.Option(None, "--highlevel-workers", min=1, help="train_highl
                            "core: runs use 1 thread).")
 
 
-@command(writes=True, reads=True)
-def run_antmaze(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
-                bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
-                bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE,
-                highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
-                highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
-                highlevel_eval_every: int = _HL_EVAL_EVERY,
-                highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
-                highlevel_workers: int = _HL_WORKERS, force: bool = _FORCE) -> None:
-    """AntMaze: import -> train bc (8-d latents) -> encode -> train prior, resumably; then,
-    opted into with --stages, train_highlevel: one high-level SAC run per prior integration and
-    seed and OUT/compare.png of them (the paper's Fig. 8 at the chosen scale).
+def _offline_run_command(env: str, doc: str):
+    """The `run antmaze` / `run kitchen` command: the same flags and stages, one family each."""
 
+    def run_family(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
+                   bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
+                   bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE,
+                   highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
+                   highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
+                   highlevel_eval_every: int = _HL_EVAL_EVERY,
+                   highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
+                   highlevel_workers: int = _HL_WORKERS, force: bool = _FORCE) -> None:
+        _run_offline(env, source, out, stages, bc_steps=bc_steps, prior_steps=prior_steps,
+                     bc_batch_size=bc_batch_size, seed=seed, device=device,
+                     highlevel_samples=highlevel_samples, seeds=seeds,
+                     highlevel_preset=highlevel_preset, integrations=integrations,
+                     highlevel_eval_every=highlevel_eval_every,
+                     highlevel_eval_episodes=highlevel_eval_episodes,
+                     highlevel_workers=highlevel_workers, force=force)
+
+    run_family.__name__ = run_family.__qualname__ = f"run_{env}"
+    run_family.__doc__ = doc
+    return command(writes=True, reads=True)(run_family)
+
+
+_RERUN = """
     A re-run skips every finished stage whose inputs are unchanged; a killed training stage
     continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior,
     OUT/highlevel/INTEGRATION-seedK, OUT/compare.png.
-
+"""
+_ANTMAZE = """AntMaze: import -> train bc (8-d latents) -> encode -> train prior, resumably;
+    then, opted into with --stages, train_highlevel: one high-level SAC run per prior
+    integration and seed and OUT/compare.png of them (the paper's Fig. 8 at the chosen scale).
+""" + _RERUN + """
     Example: mocapkit run antmaze mocapkit/antmaze-medium-diverse-v1 --out runs/antmaze
     --stages import,train_bc,encode,train_prior,train_highlevel --seeds 0,1 --highlevel-workers 2
     """
-    _run_offline("antmaze", source, out, stages, bc_steps=bc_steps, prior_steps=prior_steps,
-                 bc_batch_size=bc_batch_size, seed=seed, device=device,
-                 highlevel_samples=highlevel_samples, seeds=seeds,
-                 highlevel_preset=highlevel_preset, integrations=integrations,
-                 highlevel_eval_every=highlevel_eval_every,
-                 highlevel_eval_episodes=highlevel_eval_episodes,
-                 highlevel_workers=highlevel_workers, force=force)
-
-
-@command(writes=True, reads=True)
-def run_kitchen(source: str = _SOURCE, out: Path = _OUT, stages: str = _STAGES,
-                bc_steps: int = _BC_STEPS, prior_steps: int = _PRIOR_STEPS,
-                bc_batch_size: int = _BATCH, seed: int = _SEED, device: str = _DEVICE,
-                highlevel_samples: int = _HL_SAMPLES, seeds: str = _SEEDS,
-                highlevel_preset: str = _HL_PRESET, integrations: str = _INTEGRATIONS,
-                highlevel_eval_every: int = _HL_EVAL_EVERY,
-                highlevel_eval_episodes: int = _HL_EVAL_EPISODES,
-                highlevel_workers: int = _HL_WORKERS, force: bool = _FORCE) -> None:
-    """Kitchen: import -> train bc (10-d latents, 4 stacked observations) -> encode -> train
-    prior, resumably; train_highlevel (opt-in with --stages) as in `run antmaze`.
-
-    A re-run skips every finished stage whose inputs are unchanged; a killed training stage
-    continues from its latest checkpoint. Outputs: OUT/data, OUT/bc, OUT/latents, OUT/prior,
-    OUT/highlevel/INTEGRATION-seedK, OUT/compare.png.
-
+_KITCHEN = """Kitchen: import -> train bc (10-d latents, 4 stacked observations) -> encode ->
+    train prior, resumably; train_highlevel (opt-in with --stages) as in `run antmaze`.
+""" + _RERUN + """
     Example: mocapkit run kitchen D4RL/kitchen/mixed-v2 --out runs/kitchen
     """
-    _run_offline("kitchen", source, out, stages, bc_steps=bc_steps, prior_steps=prior_steps,
-                 bc_batch_size=bc_batch_size, seed=seed, device=device,
-                 highlevel_samples=highlevel_samples, seeds=seeds,
-                 highlevel_preset=highlevel_preset, integrations=integrations,
-                 highlevel_eval_every=highlevel_eval_every,
-                 highlevel_eval_episodes=highlevel_eval_episodes,
-                 highlevel_workers=highlevel_workers, force=force)
+run_antmaze = _offline_run_command("antmaze", _ANTMAZE)
+run_kitchen = _offline_run_command("kitchen", _KITCHEN)

@@ -40,7 +40,7 @@ from mocapkit.highlevel.config import (
 from mocapkit.highlevel.tasks import antmaze_task
 from mocapkit.offline.evaluate import env_spec_of
 from mocapkit.offline.models import BCTrainConfig, bc_config, resolve_bc_config
-from mocapkit.offline.training import check_env, fit_bc, open_offline
+from mocapkit.offline.training import bc_data, check_env, fit_bc, open_offline
 from mocapkit.outputs import writes
 from mocapkit.pipelines.highlevel import train_highlevel_runs
 from mocapkit.pipelines.representation import (
@@ -243,7 +243,7 @@ def train_bc_stage(config: BCTrainConfig, data: str | Path | None, out: str | Pa
     check_env(config, dataset)
     config = dataclasses.replace(resolve_bc_config(config, dataset),
                                  data=str(Path(dataset.root).resolve()))
-    return train(fit_bc, config, dataset, out, resume=resume, ctx=ctx)
+    return train(fit_bc, config, bc_data(dataset), out, resume=resume, ctx=ctx)
 
 
 @writes("policy_run")

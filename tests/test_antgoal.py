@@ -29,8 +29,8 @@ from mocapkit.offline.envs import make_env
 from mocapkit.rl.antgoal import (
     AntGoalData,
     AntGoalTrainConfig,
-    goal_features,
-    goal_features_numpy,
+    goal_inputs,
+    goal_inputs_numpy,
     train_antgoal,
 )
 from mocapkit.rl.goal_policy import load_antgoal_policy, ship_policy, shipped_policy_path
@@ -258,26 +258,26 @@ def test_goal_features_do_not_depend_on_the_world_yaw():
     turned[:, 1:5] = [quaternion_multiply(yaw_quaternion(angle), q) for q in obs[:, 1:5]]
     turned[:, 13:15] = obs[:, 13:15] @ np.array([[c, s], [-s, c]])
     turned_goal = goal @ np.array([[c, s], [-s, c]])
-    features = goal_features(torch.from_numpy(obs), torch.from_numpy(goal))
-    turned_features = goal_features(torch.from_numpy(turned), torch.from_numpy(turned_goal))
+    features = goal_inputs(torch.from_numpy(obs), torch.from_numpy(goal))
+    turned_features = goal_inputs(torch.from_numpy(turned), torch.from_numpy(turned_goal))
     assert features.shape == (6, 35)
     np.testing.assert_allclose(features.numpy(), turned_features.numpy(), atol=1e-12)
     # and they do depend on where the goal is relative to the ant's heading
-    other = goal_features(torch.from_numpy(obs), torch.from_numpy(goal[:, ::-1].copy()))
+    other = goal_inputs(torch.from_numpy(obs), torch.from_numpy(goal[:, ::-1].copy()))
     assert not torch.allclose(features, other)
 
 
 def test_the_numpy_actor_computes_the_torch_actor_s_actions():
     """`GoalReachingPolicy.act` runs `NumpyGoalActor` (numpy features, float32 MLP): the same
-    features as `goal_features` and the same actions as the torch `GoalActor`, also for a
+    features as `goal_inputs` and the same actions as the torch `GoalActor`, also for a
     torso with a vertical x axis (the heading fallback)."""
     rng = np.random.default_rng(1)
     obs = rng.normal(size=(64, 27))
     obs[:, 1:5] /= np.linalg.norm(obs[:, 1:5], axis=-1, keepdims=True)
     obs[0, 1:5] = [math.cos(math.pi / 4), 0.0, -math.sin(math.pi / 4), 0.0]  # x axis up
     goal = rng.normal(size=(64, 2)) * 4
-    torch_features = goal_features(torch.from_numpy(obs), torch.from_numpy(goal)).numpy()
-    np.testing.assert_allclose(goal_features_numpy(obs, goal), torch_features, atol=1e-12)
+    torch_features = goal_inputs(torch.from_numpy(obs), torch.from_numpy(goal)).numpy()
+    np.testing.assert_allclose(goal_inputs_numpy(obs, goal), torch_features, atol=1e-12)
     policy = load_antgoal_policy()
     with torch.no_grad():
         mean, std = policy.actor(torch.from_numpy(obs), torch.from_numpy(goal))

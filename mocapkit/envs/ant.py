@@ -31,7 +31,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from mocapkit.envs.mjdata_batch import reset_datas
+from mocapkit.envs.mjdata_batch import get_states, reset_datas, set_states
 
 FRAME_SKIP = 5
 """Physics steps per control step (gymnasium's ``AntEnv``)."""
@@ -117,22 +117,11 @@ class AntBatch:
     def get_state(self) -> np.ndarray:
         """(N, S) float64 ``mj_getState(mjSTATE_INTEGRATION)`` of every ant (time, qpos, qvel,
         warm start, controls, ...): enough to continue bit for bit (`set_state`)."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        states = np.empty((self.num_envs, mujoco.mj_stateSize(self.model, spec)))
-        for env, data in enumerate(self.datas):
-            mujoco.mj_getState(self.model, data, states[env], spec)
-        return states
+        return get_states(self.model, self.datas)
 
     def set_state(self, states: np.ndarray) -> None:
         """Restore `get_state`'s (N, S) states (then ``mj_forward``)."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        states = np.ascontiguousarray(states, dtype=np.float64)
-        expected = (self.num_envs, mujoco.mj_stateSize(self.model, spec))
-        if states.shape != expected:
-            raise ValueError(f"expected {expected} ant states, got {states.shape}")
+        set_states(self.model, self.datas, states, self._warnings, "ant")
         for env, data in enumerate(self.datas):
-            mujoco.mj_setState(self.model, data, states[env], spec)
-            mujoco.mj_forward(self.model, data)
-            self._warnings[env] = data.warning.number.sum()
             self.qpos[env] = data.qpos
             self.qvel[env] = data.qvel

@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 import mujoco
 import numpy as np
 
-from mocapkit.envs.mjdata_batch import reset_datas
+from mocapkit.envs.mjdata_batch import get_states, reset_datas, set_states
 from mocapkit.kinematics import v2020
 
 TOUCH_THRESHOLD = 1e-3
@@ -163,24 +163,12 @@ class HumanoidBatch:
         """(N, S) float64: every humanoid's full integration state (``mj_getState`` with
         ``mjSTATE_INTEGRATION``: time, qpos, qvel, act, warm start, controls, applied forces),
         enough to continue the simulation bit for bit (`set_state`)."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        states = np.empty((self.num_envs, mujoco.mj_stateSize(self.model, spec)))
-        for env, data in enumerate(self.datas):
-            mujoco.mj_getState(self.model, data, states[env], spec)
-        return states
+        return get_states(self.model, self.datas)
 
     def set_state(self, states: np.ndarray) -> None:
         """Restore `get_state`'s (N, S) states (then ``mj_forward`` and `read`); stepping on
         from here gives the trajectory the saved humanoids would have had."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        states = np.ascontiguousarray(states, dtype=np.float64)
-        if states.shape != (self.num_envs, mujoco.mj_stateSize(self.model, spec)):
-            raise ValueError(f"expected ({self.num_envs}, {mujoco.mj_stateSize(self.model, spec)})"
-                             f" states, got {states.shape}")
-        for env, data in enumerate(self.datas):
-            mujoco.mj_setState(self.model, data, states[env], spec)
-            mujoco.mj_forward(self.model, data)
-            self._warnings[env] = data.warning.number.sum()
+        set_states(self.model, self.datas, states, self._warnings, "humanoid")
         self.read()
 
     def read(self, env_ids: np.ndarray | None = None) -> None:

@@ -17,7 +17,7 @@ from typing import Any
 
 from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.errors import UsageError
-from mocapkit.highlevel.integrations import INTEGRATIONS
+from mocapkit.highlevel.integrations import INTEGRATION_CLASSES, INTEGRATIONS
 from mocapkit.highlevel.sac import SACConfig
 from mocapkit.highlevel.tasks import check_task_env, task_env_kwargs, task_family
 from mocapkit.train.config import TrainConfig, replace_config
@@ -45,11 +45,7 @@ INTEGRATION_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {
 temperature, eps and w; regularize delta, c, w; options k). Options' context 1 and temperature
 0 are this implementation's (the option is then a function of the decision alone)."""
 INTEGRATION_SETTINGS: dict[str, frozenset[str]] = {
-    "none": frozenset(),
-    "explore": frozenset({"context", "prior_steps", "anneal", "explore_eps", "prior_temperature"}),
-    "regularize": frozenset({"context", "delta", "anneal"}),
-    "options": frozenset({"context", "option_length", "prior_temperature"}),
-}
+    name: cls.settings for name, cls in INTEGRATION_CLASSES.items()}
 """The settings each integration reads (the others must stay None)."""
 @dataclass
 class HighLevelTrainConfig(TrainConfig):

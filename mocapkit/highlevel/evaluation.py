@@ -19,6 +19,7 @@ from mocapkit.highlevel.tasks import ANTMAZE_GOAL as GOAL
 from mocapkit.highlevel.tasks import ANTMAZE_XY as XY
 from mocapkit.highlevel.tasks import VectorTask
 from mocapkit.interrupts import raise_if_pending
+from mocapkit.train.curves import Panel, plot_panels
 
 EVAL_CSV = "eval.csv"
 CURVES = "curves.png"
@@ -48,7 +49,7 @@ def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner
         total = np.zeros(count)
         steps = np.zeros(count, np.int64)
         success = np.zeros(count, bool)
-        if records is not None and task.family == "antmaze":
+        if records is not None and task.draws_paths:
             paths = {int(env): [task.stack[env, -1, XY]] for env in wave}
         while active.any():
             raise_if_pending()
@@ -73,21 +74,15 @@ def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner
                 completed.append(result.completed[env])
                 if records is not None:
                     record = {"episode": int(first + env), "return": float(total[env]),
-                              "steps": int(steps[env])}
-                    if task.family == "antmaze":
-                        record.update(success=bool(success[env]), xy=np.stack(paths[env]),
+                              "steps": int(steps[env]),
+                              **task.episode_record(success[env], result.completed[env])}
+                    if task.draws_paths:
+                        record.update(xy=np.stack(paths[env]),
                                       goal=result.observation[env, GOAL].copy())
-                    if task.family == "kitchen":
-                        record["completed_subtasks"] = int(result.completed[env])
                     records.append(record)
             active &= ~ended
-    out = {"episodes": float(len(returns)), "return_mean": float(np.mean(returns)),
-           "length_mean": float(np.mean(lengths))}
-    if task.family == "antmaze":
-        out["success_rate"] = float(np.mean(successes))
-    if task.family == "kitchen":
-        out["completed_subtasks_mean"] = float(np.mean(completed))
-    return out
+    return {"episodes": float(len(returns)), "return_mean": float(np.mean(returns)),
+            "length_mean": float(np.mean(lengths)), **task.episode_figures(successes, completed)}
 
 
 class EvalLog:
@@ -123,28 +118,14 @@ class EvalLog:
 
 def write_curves(path: Path, rows: list[dict[str, Any]], title: str) -> None:
     """Evaluation success rate (AntMaze) or completed subtasks (Kitchen) and return against
-    samples, as a PNG (matplotlib's Agg canvas)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+    samples, as a PNG (`train.curves.plot_panels`)."""
     samples = [float(r["samples"]) for r in rows]
-    panels = [(name, label) for name, label in (("success_rate", "success rate"),
-                                                 ("completed_subtasks_mean",
-                                                  "completed subtasks"),
-                                                 ("return_mean", "return"))
+    panels = [Panel(label, label, [("", samples, [float(r[name]) for r in rows], "o-")])
+              for name, label in (("success_rate", "success rate"),
+                                  ("completed_subtasks_mean", "completed subtasks"),
+                                  ("return_mean", "return"))
               if rows and str(rows[0].get(name, "")) != ""]
-    figure = Figure(figsize=(4.5 * len(panels), 3.2))
-    FigureCanvasAgg(figure)
-    for index, (name, label) in enumerate(panels):
-        axes = figure.add_subplot(1, len(panels), index + 1)
-        axes.plot(samples, [float(r[name]) for r in rows], marker="o")
-        axes.set_xlabel("samples")
-        axes.set_ylabel(label)
-        axes.grid(alpha=0.3)
-    figure.suptitle(title)
-    figure.tight_layout()
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=100)
+    plot_panels(panels, path, "samples", title)
 
 
 # -- the training run ------------------------------------------------------------------------------

@@ -23,8 +23,8 @@ table of App. C.6), behind one interface the trainer calls.
   likely component's mean) for z_{t+1..t+k-1}, from the last ``context`` executed latents
   ending with z_t (default 1: the option is a function of z_t alone); the low level follows
   them. Stored steps carry the option's z_t and i, the steps since the decision; the critics
-  also see i and k (`Options.features`: one-hot i over k entries, and k / seq_len) (Whitney et
-  al. 2020). A step i into an option is trained towards
+  also see i and k (`Options.option_encoding`: one-hot i over k entries, and k / seq_len)
+  (Whitney et al. 2020). A step i into an option is trained towards
   sum_{j < k-i} gamma^j r_{t+j} + gamma^(k-i) V(s_{t+k-i}), V(s) = min_j Q'_j(s, z', x_0) -
   alpha log pi(z' | s) with x_0 the features of a new decision; an episode end inside the
   option stops the sum there (terminated: no bootstrap; truncated: bootstrap from the final
@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -46,7 +47,6 @@ from mocapkit.errors import UsageError
 from mocapkit.highlevel.replay import Columns, ReplayBuffer
 from mocapkit.models.prior import LatentPrior, TanhGaussianMixture
 
-INTEGRATIONS = ("none", "explore", "regularize", "options")
 Propose = Callable[[np.ndarray], np.ndarray]
 """Environment indices (n,) -> the policy's latents (n, Z) for them (or uniform ones during
 the warm-up)."""
@@ -109,11 +109,27 @@ class Acted:
 
 
 class Plain:
-    """``none``: the policy's latents, nothing else. Base class of the others."""
+    """``none``: the policy's latents, nothing else. Base class of the others.
+
+    Each integration class is the one place that knows it: ``settings`` (the
+    `HighLevelTrainConfig` fields it reads; the others must stay None), ``from_config``,
+    ``critic_extra_of`` (extra critic inputs X) and what it logs (``figures``,
+    ``prior_steps``). `INTEGRATION_CLASSES` maps ``--integration`` names to them."""
 
     prior: LatentPrior | None = None
     temperature = 1.0
     critic_extra = 0  # extra critic inputs X
+    settings: ClassVar[frozenset[str]] = frozenset()
+
+    @classmethod
+    def from_config(cls, config: Any, prior: LatentPrior | None, envs: int) -> "Plain":
+        """This integration acting in ``envs`` environments of a resolved config."""
+        return cls(envs, config.latent_dim)
+
+    @classmethod
+    def critic_extra_of(cls, config: Any) -> int:
+        """Extra critic inputs X of a config (0: the critic sees observation and latent)."""
+        return 0
 
     def __init__(self, envs: int, latent_dim: int, history: int = 64):
         self.envs, self.latent_dim = envs, latent_dim
@@ -135,6 +151,10 @@ class Plain:
     def figures(self, samples: int) -> dict[str, float]:
         """Schedule values logged at ``samples``."""
         return {}
+
+    def prior_steps(self) -> int | None:
+        """Environments the prior drove in the last lock-step (None: it never drives)."""
+        return None
 
     def _generate(self, context: np.ndarray, steps: int, generator: torch.Generator
                   ) -> np.ndarray:
@@ -175,6 +195,16 @@ def _base_batch(replay: ReplayBuffer, serial: np.ndarray, history: int, reward: 
 class Explore(Plain):
     """See the module docstring."""
 
+    settings = frozenset({"context", "prior_steps", "anneal", "explore_eps",
+                          "prior_temperature"})
+
+    @classmethod
+    def from_config(cls, config, prior, envs):
+        return cls(envs, config.latent_dim, prior, config.explore_eps, config.anneal,
+                   config.prior_steps, config.context, config.prior_temperature)
+
+    def prior_steps(self) -> int | None:
+        return int(self.from_prior.sum())
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, eps: float, anneal: int,
                  rate: float, context: int, temperature: float):
@@ -227,6 +257,11 @@ class Explore(Plain):
 class Regularize(Plain):
     """See the module docstring."""
 
+    settings = frozenset({"context", "delta", "anneal"})
+
+    @classmethod
+    def from_config(cls, config, prior, envs):
+        return cls(envs, config.latent_dim, prior, config.delta, config.anneal, config.context)
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, delta: float,
                  anneal: int, context: int):
@@ -289,6 +324,16 @@ class Regularize(Plain):
 class Options(Plain):
     """See the module docstring."""
 
+    settings = frozenset({"context", "option_length", "prior_temperature"})
+
+    @classmethod
+    def from_config(cls, config, prior, envs):
+        return cls(envs, config.latent_dim, prior, config.option_length, config.context,
+                   config.prior_temperature)
+
+    @classmethod
+    def critic_extra_of(cls, config) -> int:
+        return config.option_length + 1  # one-hot steps into the option, and its length
 
     def __init__(self, envs: int, latent_dim: int, prior: LatentPrior, length: int,
                  context: int = 1, temperature: float = 0.0):
@@ -298,12 +343,13 @@ class Options(Plain):
         if not 1 <= context <= prior.config.seq_len:
             raise UsageError(f"options' context must be in [1, {prior.config.seq_len}]")
         self.prior, self.length, self.context_length = prior, length, context
+        self.option_length = length
         self.temperature, self.seq_len = temperature, prior.config.seq_len
-        self.critic_extra = length + 1
+        self.critic_extra = self.critic_extra_of(self)  # reads self.option_length
         self.plan = np.zeros((envs, length, latent_dim), np.float32)
         self.step = np.zeros(envs, np.int64)  # steps into each environment's option
 
-    def features(self, steps: np.ndarray) -> np.ndarray:
+    def option_encoding(self, steps: np.ndarray) -> np.ndarray:
         """(N, k + 1) critic inputs of steps i (N,) into an option: one-hot i, k / seq_len."""
         out = np.zeros((len(steps), self.length + 1), np.float32)
         out[np.arange(len(steps)), steps] = 1.0
@@ -335,8 +381,8 @@ class Options(Plain):
         steps = replay.option_step[replay.position(serial)].astype(np.int64)
         reward, discount, reached, _ = replay.forward(serial, self.length - steps, gamma)
         out = _base_batch(replay, serial, history, reward, discount, reached)
-        out["critic_input"] = torch.from_numpy(self.features(steps))
-        out["decision_input"] = torch.from_numpy(self.features(np.zeros_like(steps)))
+        out["critic_input"] = torch.from_numpy(self.option_encoding(steps))
+        out["decision_input"] = torch.from_numpy(self.option_encoding(np.zeros_like(steps)))
         return out
 
     def accept(self, replay):
@@ -344,3 +390,9 @@ class Options(Plain):
             steps = replay.option_step[replay.position(serial)].astype(np.int64)
             return replay.forward(serial, self.length - steps, 1.0)[3]
         return complete
+
+
+INTEGRATION_CLASSES: dict[str, type[Plain]] = {
+    "none": Plain, "explore": Explore, "regularize": Regularize, "options": Options}
+"""``--integration`` name -> its class: a new integration is a class and a line here."""
+INTEGRATIONS = tuple(INTEGRATION_CLASSES)

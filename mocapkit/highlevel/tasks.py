@@ -1,7 +1,7 @@
 """The tasks a high-level policy learns: E environments in lock-step behind a frozen low level.
 
 A task turns latents (E, Z) in (-1, 1) into environment actions and reports what the high level
-needs per step: its observation features (E, O) float32 (the policy sees the last H of them
+needs per step: its high-level observation (E, O) float32 (the policy sees the last H of them
 stacked, oldest first; at an episode's start the first repeats), the reward, termination,
 truncation, ``success`` and completed subtasks.
 
@@ -47,7 +47,7 @@ antmaze-umaze goes round the U (the U-maze data's own evaluation cells, (1, 3) -
 two-cell straight line)."""
 MAZE_CELL = 4.0  # m: AntMaze's maze_size_scaling
 ANTMAZE_XY, ANTMAZE_GOAL = slice(27, 29), slice(29, 31)
-"""Where `AntMazeTask.features` holds the ant's XY and the goal."""
+"""Where `AntMazeTask.high_observation` holds the ant's XY and the goal."""
 
 
 def task_family(task: str) -> str:
@@ -137,7 +137,7 @@ class FrozenLowLevel:
 
 @dataclass
 class TaskStep:
-    """One lock-step of all E environments (features of the observation reached: for an ended
+    """One lock-step of all E environments (the high-level observation reached: for an ended
     episode its final observation)."""
 
     observation: np.ndarray  # (E, O) float32
@@ -164,7 +164,7 @@ class VectorTask:
         self.action_low, self.action_high, self.action_dtype = space.low, space.high, space.dtype
         self.history, self.low_history = history, low_history
         self.count = envs
-        self.stack: np.ndarray | None = None  # (E, H, O) high-level features
+        self.stack: np.ndarray | None = None  # (E, H, O) high-level observations
         self.low_stack: np.ndarray | None = None  # (E, H_low, D) low-level observations
         self.completed = np.zeros(envs, np.int64)
 
@@ -172,8 +172,8 @@ class VectorTask:
         return make_env(env_id, **kwargs)
 
     # -- what subclasses define -------------------------------------------------------------------
-    def features(self, observation) -> np.ndarray:
-        """(O,) float32 high-level features of one observation."""
+    def high_observation(self, observation) -> np.ndarray:
+        """(O,) float32: the high-level observation of one environment observation."""
         return np.asarray(observation, np.float32)
 
     def low_observation(self, observation) -> np.ndarray:
@@ -198,19 +198,20 @@ class VectorTask:
 
     # -- stepping ----------------------------------------------------------------------------------
     def reset(self, envs: Sequence[int], seeds: Sequence[int]) -> np.ndarray:
-        """Reset environments ``envs`` with ``seeds``; returns their features (n, O)."""
+        """Reset environments ``envs`` with ``seeds``; returns their high-level observations
+        (n, O)."""
         out = []
         for env_index, seed in zip(envs, seeds):
             observation, _ = self.envs[env_index].reset(seed=int(seed))
-            features = self.features(observation)
+            observed = self.high_observation(observation)
             low = self.low_observation(observation)
             if self.stack is None:
-                self.stack = np.zeros((self.count, self.history, len(features)), np.float32)
+                self.stack = np.zeros((self.count, self.history, len(observed)), np.float32)
                 self.low_stack = np.zeros((self.count, self.low_history, len(low)), np.float32)
-            self.stack[env_index] = features
+            self.stack[env_index] = observed
             self.low_stack[env_index] = low
             self.completed[env_index] = 0
-            out.append(features)
+            out.append(observed)
         return np.stack(out) if out else np.zeros((0, self.observation_dim), np.float32)
 
     def stacks(self) -> np.ndarray:
@@ -224,7 +225,7 @@ class VectorTask:
         actions = np.clip(self.actions(latents), self.action_low, self.action_high) \
             .astype(self.action_dtype)
         count = self.count
-        features = self.stack[:, -1].copy()
+        observed = self.stack[:, -1].copy()
         low = self.low_stack[:, -1].copy()
         reward = np.zeros(count, np.float32)
         terminated, truncated = np.zeros(count, bool), np.zeros(count, bool)
@@ -233,20 +234,32 @@ class VectorTask:
         for index in stepping:
             observation, env_reward, terminated[index], truncated[index], info = \
                 self.envs[index].step(actions[index])
-            features[index] = self.features(observation)
+            observed[index] = self.high_observation(observation)
             low[index] = self.low_observation(observation)
             reward[index] = self.reward(observation, env_reward, info)
             success[index] = bool(info.get("success", False))
             self.completed[index] = len(info.get("episode_task_completions", ()))
         if active is None:
-            self.stack = np.concatenate([self.stack[:, 1:], features[:, None]], axis=1)
+            self.stack = np.concatenate([self.stack[:, 1:], observed[:, None]], axis=1)
             self.low_stack = np.concatenate([self.low_stack[:, 1:], low[:, None]], axis=1)
         else:
             self.stack[active] = np.concatenate([self.stack[active, 1:],
-                                                 features[active, None]], axis=1)
+                                                 observed[active, None]], axis=1)
             self.low_stack[active] = np.concatenate([self.low_stack[active, 1:],
                                                      low[active, None]], axis=1)
-        return TaskStep(features, reward, terminated, truncated, success, self.completed.copy())
+        return TaskStep(observed, reward, terminated, truncated, success, self.completed.copy())
+
+    draws_paths = False  # evaluation records hold the XY path and the goal
+
+    def episode_figures(self, successes: Sequence[bool], completed: Sequence[int]
+                        ) -> dict[str, float]:
+        """The family's own figures over finished episodes (their success flags and
+        completed subtasks): logged beside the returns."""
+        return {}
+
+    def episode_record(self, success: bool, completed: int) -> dict[str, Any]:
+        """The family's own entries of one finished episode's evaluation record."""
+        return {}
 
     def close(self) -> None:
         for env in self.envs:
@@ -289,11 +302,18 @@ class LowLevelTask(VectorTask):
 
 class AntMazeTask(LowLevelTask):
     family = "antmaze"
+    draws_paths = True
+
+    def episode_figures(self, successes, completed):
+        return {"success_rate": float(np.mean(successes))}
+
+    def episode_record(self, success, completed):
+        return {"success": bool(success)}
 
     def __init__(self, env_id, env_kwargs, envs, low_level, max_episode_steps=None):
         super().__init__(env_id, env_kwargs, envs, 1, low_level, max_episode_steps)
 
-    def features(self, observation) -> np.ndarray:
+    def high_observation(self, observation) -> np.ndarray:
         return np.concatenate([observation["observation"], observation["achieved_goal"],
                                observation["desired_goal"]]).astype(np.float32)
 
@@ -313,14 +333,20 @@ class AntMazeTask(LowLevelTask):
 class KitchenTask(LowLevelTask):
     family = "kitchen"
 
+    def episode_figures(self, successes, completed):
+        return {"completed_subtasks_mean": float(np.mean(completed))}
+
+    def episode_record(self, success, completed):
+        return {"completed_subtasks": int(completed)}
+
     def __init__(self, env_id, env_kwargs, envs, low_level, max_episode_steps=None):
         super().__init__(env_id, env_kwargs, envs, low_level.history, low_level,
                          max_episode_steps)
 
-    def features(self, observation) -> np.ndarray:
+    def high_observation(self, observation) -> np.ndarray:
         return np.asarray(observation["observation"], np.float32)
 
-    low_observation = features
+    low_observation = high_observation
 
     def reward(self, observation, env_reward, info) -> float:
         return float(len(info.get("step_task_completions", ())))

@@ -45,7 +45,7 @@ from mocapkit import provenance as prov
 from mocapkit.errors import MocapkitError, UsageError
 from mocapkit.highlevel.config import HighLevelTrainConfig
 from mocapkit.highlevel.evaluation import CURVES, EVAL_CSV, EvalLog, evaluate, write_curves
-from mocapkit.highlevel.integrations import Explore, Options, Plain, Regularize
+from mocapkit.highlevel.integrations import INTEGRATION_CLASSES, Plain
 from mocapkit.highlevel.replay import ReplayBuffer
 from mocapkit.highlevel.sac import SACLearner
 from mocapkit.highlevel.tasks import FrozenLowLevel, VectorTask, make_task
@@ -82,7 +82,7 @@ def build_task(config: HighLevelTrainConfig, data: HighLevelData, envs: int,
 
 def build_learner(config: HighLevelTrainConfig) -> SACLearner:
     """The (untrained) SAC learner of a resolved config (initialised from ``seed``)."""
-    extra = (config.option_length + 1) if config.integration == "options" else 0
+    extra = INTEGRATION_CLASSES[config.integration].critic_extra_of(config)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         return SACLearner(config.history * config.observation_dim, config.latent_dim,
@@ -95,16 +95,9 @@ def build_integration(config: HighLevelTrainConfig, prior: nn.Module | None, env
     name = config.integration
     if name != "none" and prior is None:
         raise UsageError(f"--integration {name} needs --prior RUN")
-    if name == "explore" and not evaluation:
-        return Explore(envs, config.latent_dim, prior, config.explore_eps, config.anneal,
-                       config.prior_steps, config.context, config.prior_temperature)
-    if name == "regularize" and not evaluation:
-        return Regularize(envs, config.latent_dim, prior, config.delta, config.anneal,
-                          config.context)
-    if name == "options":
-        return Options(envs, config.latent_dim, prior, config.option_length, config.context,
-                       config.prior_temperature)
-    return Plain(envs, config.latent_dim)
+    if evaluation and name in ("explore", "regularize"):  # they change training only
+        name = "none"
+    return INTEGRATION_CLASSES[name].from_config(config, prior, envs)
 
 
 
@@ -191,8 +184,9 @@ class HighLevelRun:
                         result.observation, acted.option_step, acted.row)
         self.samples += self.config.envs
         interval.samples += self.config.envs
-        if isinstance(self.integration, Explore):
-            interval.prior_steps += int(self.integration.from_prior.sum())
+        prior_steps = self.integration.prior_steps()
+        if prior_steps is not None:
+            interval.prior_steps += prior_steps
         self.episode_return += result.reward
         self.episode_success |= result.success
         finished = np.flatnonzero(ended)
@@ -240,14 +234,11 @@ class HighLevelRun:
             row.update(self.last_terms)
         if interval.returns:
             row.update(episodes=len(interval.returns),
-                       return_mean=float(np.mean(interval.returns)))
-            if self.task.family == "antmaze":
-                row["success_rate"] = float(np.mean(interval.successes))
-            if self.task.family == "kitchen":
-                row["completed_subtasks_mean"] = float(np.mean(interval.completed))
+                       return_mean=float(np.mean(interval.returns)),
+                       **self.task.episode_figures(interval.successes, interval.completed))
         if self.last_returns:
             row["return_last10"] = float(np.mean(self.last_returns))
-        if isinstance(self.integration, Explore):
+        if self.integration.prior_steps() is not None:
             row["prior_step_fraction"] = interval.prior_steps / max(interval.samples, 1)
         row.update(self.integration.figures(self.samples))
         per_sample = max(interval.samples, 1)

@@ -11,6 +11,7 @@ resume with other data is refused.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -62,24 +63,37 @@ def split_steps(config: BCTrainConfig, dataset: Dataset) -> tuple[OfflineSteps, 
             OfflineSteps(dataset, history, future, ranges=split.val))
 
 
-def fit_bc(config: BCTrainConfig, data: Dataset, run: RunDir, ctx: DistContext
+@dataclass
+class BCData:
+    """What `fit_bc` learns from: the offline ``dataset`` (its steps split by the config) and
+    the ``provenance`` to record (`bc_data`)."""
+
+    dataset: Dataset
+    provenance: dict[str, str] = field(default_factory=dict)
+
+
+def bc_data(dataset: Dataset) -> BCData:
+    """`BCData` of an offline dataset, its manifest's hash as the provenance."""
+    return BCData(dataset, {prov.DATA_MANIFEST: dataset.manifest_sha256 or ""})
+
+
+def fit_bc(config: BCTrainConfig, data: BCData, run: RunDir, ctx: DistContext
            ) -> dict[str, Any]:
-    """Train the encoder + BC on the offline dataset ``data`` (``config`` resolved for it:
-    `resolve_bc_config`, ``data`` its path, which ``d4rl eval`` re-enacts).
+    """Train the encoder + BC on ``data.dataset`` (``config`` resolved for it:
+    `resolve_bc_config`, ``config.data`` its path, which ``d4rl eval`` re-enacts).
 
     Metrics: ``val_action_error`` and ``val_action_error_zero`` (mean ||pi(s, tanh(mean)) - a||
     and mean ||a|| over the validation steps), the same on the training steps as
     ``train_action_error(_zero)``, ``train_steps`` / ``val_steps`` counts and the last log
     interval's loss terms as ``final_train_*``.
     """
-    train, val = split_steps(config, data)
-    model = build_bc_model(config, data, train)
+    train, val = split_steps(config, data.dataset)
+    model = build_bc_model(config, data.dataset, train)
     batches = dataset_batches(train, config.batch_size, config.seed, ctx.rank, ctx.world_size,
                               config.num_workers)
     validate = (lambda m: action_errors(m, val)) if len(val) else None
     result = train_loop(model, batches, config, run, ctx,
-                        provenance={prov.DATA_MANIFEST: data.manifest_sha256 or ""},
-                        validate=validate)
+                        provenance=data.provenance, validate=validate)
     if not ctx.is_main:
         return {}
     model.eval()

@@ -3,7 +3,7 @@ AntMaze ant (`mocapkit.envs.antgoal.AntGoalEnv`), through the shared training lo
 `fit_antgoal` is the trainer (``fit(config, data, run, ctx)``, run by
 `mocapkit.train.trainer.train`; `train_antgoal` does that).
 
-What the networks see (`goal_features`, 35 values from the 27-d AntMaze observation and the
+What the networks see (`goal_inputs`, 35 values from the 27-d AntMaze observation and the
 2-d goal vector, computed inside the policy so that it still reads exactly those 29 numbers):
 the torso height, the torso orientation relative to its heading frame (yaw removed; 3 x 3),
 the 8 hinge angles and velocities, the torso's linear velocity and the goal vector rotated
@@ -31,7 +31,6 @@ would spoil). The best policy by evaluation success (then fewest flips) is kept 
 from __future__ import annotations
 
 import math
-import time
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,18 +50,11 @@ from mocapkit.envs.antgoal import (
     evaluation_goals,
 )
 from mocapkit.errors import UsageError
-from mocapkit.fileio import atomic_path, read_json, write_json_atomic
+from mocapkit.fileio import read_json, write_json_atomic
 from mocapkit.rl.env_state import EnvStateCheckpoint
-from mocapkit.rl.ppo import (
-    IterationMinibatches,
-    PPOConfig,
-    PPOLearner,
-    check_whole_iterations,
-    gae,
-    gaussian_log_prob,
-)
+from mocapkit.rl.ppo import PPOConfig, PPOLearner, UnrollCollector, check_whole_iterations
 from mocapkit.train.config import TrainConfig, config_to_dict
-from mocapkit.train.curves import read_log
+from mocapkit.train.curves import Panel, plot_panels, read_log
 from mocapkit.train.distributed import DistContext
 from mocapkit.train.loop import train_loop
 from mocapkit.train.run_dir import RunDir, load_checkpoint
@@ -81,7 +73,7 @@ NOISY_EVAL_STD = 0.2
 
 
 # -- what the networks see ----------------------------------------------------------------------
-def goal_features(observation: Tensor, goal_vector: Tensor) -> Tensor:
+def goal_inputs(observation: Tensor, goal_vector: Tensor) -> Tensor:
     """(..., 35) heading-frame features (module docstring) from AntMaze observations
     (..., 27) and goal vectors (..., 2) (world frame, m); in their dtype."""
     z = observation[..., 0:1]
@@ -107,8 +99,8 @@ def goal_features(observation: Tensor, goal_vector: Tensor) -> Tensor:
     return torch.cat([z, tilt, joints, joint_velocity, linear_h, angular, goal_h, distance], -1)
 
 
-def goal_features_numpy(observation: np.ndarray, goal_vector: np.ndarray) -> np.ndarray:
-    """`goal_features` in numpy, float64 (N, 35) from (N, 27) and (N, 2): the same numbers
+def goal_inputs_numpy(observation: np.ndarray, goal_vector: np.ndarray) -> np.ndarray:
+    """`goal_inputs` in numpy, float64 (N, 35) from (N, 27) and (N, 2): the same numbers
     without torch's per-operation overhead (acting one ant at a time, as AntMaze data
     collection does)."""
     o = np.asarray(observation, dtype=np.float64)
@@ -131,7 +123,7 @@ def goal_features_numpy(observation: np.ndarray, goal_vector: np.ndarray) -> np.
 
 class GoalActor(nn.Module):
     """The deployable policy: (observation (N, 27), goal vector (N, 2)) -> (mean (N, 8),
-    std (8,)) through `goal_features`, the running normaliser and the Gaussian policy."""
+    std (8,)) through `goal_inputs`, the running normaliser and the Gaussian policy."""
 
     def __init__(self, learner: PPOLearner):
         super().__init__()
@@ -139,7 +131,7 @@ class GoalActor(nn.Module):
         self.policy = learner.policy
 
     def forward(self, observation: Tensor, goal_vector: Tensor) -> tuple[Tensor, Tensor]:
-        features = goal_features(observation.to(torch.float64), goal_vector.to(torch.float64))
+        features = goal_inputs(observation.to(torch.float64), goal_vector.to(torch.float64))
         return self.policy(self.normalizer(features))
 
 
@@ -194,13 +186,14 @@ def build_learner(config: AntGoalTrainConfig) -> PPOLearner:
 
 
 # -- rollouts -----------------------------------------------------------------------------------
-class GoalRolloutCollector(EnvStateCheckpoint, IterationMinibatches):
+class GoalRolloutCollector(EnvStateCheckpoint, UnrollCollector):
     """Serves `PPOLearner` minibatches (`IterationMinibatches.sample`): at the first loop step
-    of every iteration it steps the ants ``unroll`` times with the current policy (noise from
-    (seed, iteration, rank)), computes GAE, then updates the input normaliser; the iteration's
-    minibatches follow in an order from (seed, iteration, epoch, rank)."""
+    of every iteration it steps the ants ``unroll`` times with the current policy
+    (`UnrollCollector`), then updates the input normaliser with the goal features seen; the
+    iteration's minibatches follow in an order from (seed, iteration, epoch, rank)."""
 
     shuffle_stream = SHUFFLE_STREAM
+    rollout_stream = ROLLOUT_STREAM
 
     def __init__(self, env: AntGoalEnv, learner: PPOLearner, config: AntGoalTrainConfig,
                  rank: int = 0, device: torch.device | None = None):
@@ -220,63 +213,29 @@ class GoalRolloutCollector(EnvStateCheckpoint, IterationMinibatches):
 
     def _inputs(self, observations: np.ndarray) -> Tensor:
         obs = torch.from_numpy(observations).to(self.device)
-        return self.learner.normalizer(goal_features(obs[:, :OBSERVATION_SIZE],
+        return self.learner.normalizer(goal_inputs(obs[:, :OBSERVATION_SIZE],
                                                      obs[:, OBSERVATION_SIZE:])).cpu()
 
-    @torch.no_grad()
-    def _collect(self, iteration: int) -> None:
-        env, learner, ppo = self.env, self.learner, self.config.ppo
-        steps, envs = ppo.unroll, env.num_envs
-        generator = torch.Generator().manual_seed(
-            stream_seed(self.config.seed, ROLLOUT_STREAM, iteration, self.rank))
-        inputs = torch.empty(steps + 1, envs, learner.normalizer.mean.numel())
-        actions = torch.empty(steps, envs, ACTION_SIZE)
-        log_prob = torch.empty(steps, envs)
-        values = torch.empty(steps + 1, envs)
-        rewards = torch.empty(steps, envs)
-        terminated = torch.empty(steps, envs, dtype=torch.bool)
-        truncated = torch.empty(steps, envs, dtype=torch.bool)
-        final_values = torch.zeros(steps, envs)
-        raw = []
-        for t in range(steps):
-            tick = time.perf_counter()
-            inputs[t] = self._inputs(self.observations)
-            raw.append(torch.from_numpy(self.observations))
-            mean, std = learner.policy(inputs[t].to(self.device))
-            mean, std = mean.cpu(), std.cpu()
-            actions[t] = mean + std * torch.randn(envs, ACTION_SIZE, generator=generator)
-            log_prob[t] = gaussian_log_prob(actions[t], mean, std)
-            values[t] = learner.values(inputs[t].to(self.device)).cpu()
-            tock = time.perf_counter()
-            next_obs, reward, term, trunc, info = env.step(
-                actions[t].clamp(-1.0, 1.0).to(torch.float64).numpy())
-            rewards[t] = torch.from_numpy(reward * ppo.reward_scale)
-            terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
-            if trunc.any():
-                rows = np.flatnonzero(trunc)
-                final = self._inputs(info["final_observation"][rows])
-                final_values[t, rows] = learner.values(final.to(self.device)).cpu()
-            ended = term | trunc
-            self.episodes += int(ended.sum())
-            self.episode_return += float(info["episode_return"][ended].sum())
-            self.goals += int(info["reached"].sum())
-            self.reward_sum += float(reward.sum())
-            self.steps_seen += envs
-            self.observations = next_obs
-            self.inference_s += tock - tick
-            self.stepping_s += time.perf_counter() - tock
-        inputs[steps] = self._inputs(self.observations)
-        raw.append(torch.from_numpy(self.observations))
-        values[steps] = learner.values(inputs[steps].to(self.device)).cpu()
-        advantages, returns = gae(rewards, values, terminated, truncated, final_values,
-                                  ppo.gamma, ppo.gae_lambda)
-        observed = torch.stack(raw[:-1]).to(self.device)
-        learner.normalizer.update(goal_features(observed[..., :OBSERVATION_SIZE],
-                                                observed[..., OBSERVATION_SIZE:]))
-        self.flat = {"inputs": inputs[:-1].flatten(0, 1), "actions": actions.flatten(0, 1),
-                     "log_prob": log_prob.flatten(), "advantages": advantages.flatten(),
-                     "returns": returns.flatten()}
-        self.iterations += 1
+    def _act(self, observations: np.ndarray):
+        inputs = self._inputs(observations)
+        mean, std = self.learner.policy(inputs.to(self.device))
+        value = self.learner.values(inputs.to(self.device)).cpu()
+        return {"inputs": inputs}, mean.cpu(), std.cpu(), value
+
+    def _values_of(self, observations: np.ndarray, rows: np.ndarray | None) -> Tensor:
+        inputs = self._inputs(observations if rows is None else observations[rows])
+        return self.learner.values(inputs.to(self.device)).cpu()
+
+    def _count(self, reward, terminated, truncated, info) -> None:
+        ended = terminated | truncated
+        self.episodes += int(ended.sum())
+        self.episode_return += float(info["episode_return"][ended].sum())
+        self.goals += int(info["reached"].sum())
+
+    def _seen(self, raw: Tensor) -> None:
+        observed = raw.to(self.device)
+        self.learner.normalizer.update(goal_inputs(observed[..., :OBSERVATION_SIZE],
+                                                     observed[..., OBSERVATION_SIZE:]))
 
     def log_extras(self) -> dict[str, float]:
         """Since the last call: seconds per iteration stepping the ants and in inference,
@@ -421,32 +380,18 @@ def train_antgoal(config: AntGoalTrainConfig, out: str | Path, *, resume: bool =
 # -- learning curves ----------------------------------------------------------------------------
 def write_curves(run: RunDir, config: AntGoalTrainConfig) -> Path:
     """RUN/curves.png: evaluation success rate and training reward per step against env
-    samples (matplotlib's Agg canvas, written atomically)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+    samples (`train.curves.plot_panels`)."""
     columns = read_log(run.log_path) if run.log_path.exists() else {}
     per_step = config.samples_per_step / 1e6
-    figure = Figure(figsize=(7, 6))
-    FigureCanvasAgg(figure)
-    top, bottom = figure.subplots(2, 1, sharex=True)
-    evaluated = columns.get("val_success_rate", [])
-    if evaluated:
-        steps, rates = zip(*evaluated)
-        top.plot(np.asarray(steps) * per_step, 100 * np.asarray(rates), marker="o")
-    top.axhline(80, color="grey", linestyle="--", linewidth=0.8)
-    top.set_ylabel(f"eval success (%)\n{config.eval_goals} goals, 0.45 m, {config.eval_steps} "
-                   "steps")
-    top.set_ylim(0, 100)
-    reward = columns.get("train_reward_per_step", [])
-    if reward:
-        steps, values = zip(*reward)
-        bottom.plot(np.asarray(steps) * per_step, values)
-    bottom.set_ylabel("training reward per step")
-    bottom.set_xlabel("environment samples (millions)")
-    figure.suptitle(f"train antgoal: {run.path.name}")
-    figure.tight_layout()
-    path = run.path / "curves.png"
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=100)
-    return path
+
+    def line(name: str, scale: float = 1.0, style: str = "-"):
+        points = columns.get(name, [])
+        steps, values = zip(*points) if points else ((), ())
+        return [("", [s * per_step for s in steps], [scale * v for v in values], style)]
+
+    panels = [Panel("eval success", f"% of {config.eval_goals} goals, 0.45 m, "
+                    f"{config.eval_steps} steps", line("val_success_rate", 100.0, "o-"),
+                    reference=80.0, y_limits=(0.0, 100.0)),
+              Panel("training reward per step", "reward", line("train_reward_per_step"))]
+    return plot_panels(panels, run.path / "curves.png", "environment samples (millions)",
+                       f"train antgoal: {run.path.name}", columns=1)

@@ -27,7 +27,7 @@ from mocapkit.rl.antgoal import (
     GoalActor,
     build_learner,
     export_policy,
-    goal_features_numpy,
+    goal_inputs_numpy,
 )
 from mocapkit.train.config import config_from_dict
 from mocapkit.train.run_dir import RunDir, load_checkpoint
@@ -60,7 +60,7 @@ class NumpyGoalActor:
 
     def __call__(self, observation: np.ndarray, goal_vector: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-        features = goal_features_numpy(observation, goal_vector)
+        features = goal_inputs_numpy(observation, goal_vector)
         h = np.clip((features - self.mean) * self.scale, -self.clip, self.clip).astype(
             np.float32)
         for index, (weight, bias) in enumerate(self.layers):

@@ -19,8 +19,11 @@ updated after each unroll, so an unroll's stored normalised inputs stay those it
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -222,3 +225,90 @@ class IterationMinibatches:
         size = self.samples_per_iteration // self.ppo.minibatches
         rows = self.order[minibatch * size:(minibatch + 1) * size]
         return {name: value[rows] for name, value in self.flat.items()}
+
+
+class UnrollCollector(IterationMinibatches):
+    """The PPO unroll both collectors share (`antgoal.GoalRolloutCollector`,
+    `tracking_ppo.TrackingPPOCollector`): ``_collect`` steps ``env`` ``ppo.unroll`` times with
+    the current policy (noise from (seed, ``rollout_stream``, iteration, rank)), bootstraps
+    truncated episodes from their final observations, computes GAE, then lets the collector
+    update its normalisers. A subclass says how it reads observations:
+
+    - ``_act(observations) -> (stored, mean, std, value)``: the minibatch inputs to keep for
+      this step (name -> (N, ...)), the policy's mean (N, A) and std, and the values (N,);
+    - ``_values_of(observations, rows)``: values (len(rows),) of raw observations' ``rows``
+      (all when None);
+    - ``_observe(env_observations)``: the raw observations kept from what ``env`` returns;
+    - ``_count(reward, terminated, truncated, info)``: its own logged counters;
+    - ``_seen(raw)``: update its normalisers with the unroll's raw observations (T, N, ...).
+    It sets ``env``, ``observations`` (raw) and ``rollout_stream`` besides what
+    `IterationMinibatches` needs."""
+
+    env: Any
+    observations: Any
+    rollout_stream: int
+    stepping_s: float
+    inference_s: float
+    reward_sum: float
+    steps_seen: int
+    iterations: int
+
+    def _act(self, observations) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+        raise NotImplementedError
+
+    def _values_of(self, observations, rows: np.ndarray | None) -> Tensor:
+        raise NotImplementedError
+
+    def _observe(self, env_observations):
+        return env_observations
+
+    def _count(self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+               info: dict) -> None:
+        pass
+
+    def _seen(self, raw: Tensor) -> None:
+        pass
+
+    @torch.no_grad()
+    def _collect(self, iteration: int) -> None:
+        env, ppo = self.env, self.ppo
+        steps, envs = ppo.unroll, env.num_envs
+        generator = torch.Generator().manual_seed(
+            stream_seed(self.seed, self.rollout_stream, iteration, self.rank))
+        stored: dict[str, list[Tensor]] = {}
+        raw, actions, log_prob, values = [], [], [], torch.empty(steps + 1, envs)
+        rewards = torch.empty(steps, envs)
+        terminated = torch.empty(steps, envs, dtype=torch.bool)
+        truncated = torch.empty(steps, envs, dtype=torch.bool)
+        final_values = torch.zeros(steps, envs)
+        for t in range(steps):
+            tick = time.perf_counter()
+            raw.append(torch.from_numpy(self.observations))
+            inputs, mean, std, values[t] = self._act(self.observations)
+            for name, value in inputs.items():
+                stored.setdefault(name, []).append(value)
+            actions.append(mean + std * torch.randn(mean.shape, generator=generator))
+            log_prob.append(gaussian_log_prob(actions[t], mean, std))
+            tock = time.perf_counter()
+            next_obs, reward, term, trunc, info = env.step(
+                actions[t].clamp(-1.0, 1.0).to(torch.float64).numpy())
+            rewards[t] = torch.from_numpy(reward * ppo.reward_scale)
+            terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
+            if trunc.any():
+                rows = np.flatnonzero(trunc)
+                final_values[t, rows] = self._values_of(info["final_observation"], rows)
+            self._count(reward, term, trunc, info)
+            self.reward_sum += float(reward.sum())
+            self.steps_seen += envs
+            self.observations = self._observe(next_obs)
+            self.inference_s += tock - tick
+            self.stepping_s += time.perf_counter() - tock
+        values[steps] = self._values_of(self.observations, None)
+        advantages, returns = gae(rewards, values, terminated, truncated, final_values,
+                                  ppo.gamma, ppo.gae_lambda)
+        self._seen(torch.stack(raw))
+        self.flat = {**{name: torch.stack(parts).flatten(0, 1) for name, parts in stored.items()},
+                     "actions": torch.stack(actions).flatten(0, 1),
+                     "log_prob": torch.stack(log_prob).flatten(),
+                     "advantages": advantages.flatten(), "returns": returns.flatten()}
+        self.iterations += 1

@@ -23,7 +23,6 @@ and the normalisers are buffers of the model).
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import torch
@@ -34,17 +33,8 @@ from mocapkit.envs.tracking import TrackingEnv
 from mocapkit.kinematics import v2020
 from mocapkit.rl.env_state import EnvStateCheckpoint
 from mocapkit.rl.networks import LatentPolicy, ObservationLayout, PolicyOutput
-from mocapkit.rl.ppo import (
-    IterationMinibatches,
-    PPOConfig,
-    RunningNorm,
-    gae,
-    gaussian_log_prob,
-    mlp,
-    ppo_loss,
-)
+from mocapkit.rl.ppo import PPOConfig, RunningNorm, UnrollCollector, mlp, ppo_loss
 from mocapkit.rl.rollout import observation_vector
-from mocapkit.train.sampling import stream_seed
 
 ROLLOUT_STREAM = 1
 SHUFFLE_STREAM = 3
@@ -132,14 +122,14 @@ class TrackingPPOLearner(nn.Module):
         return ppo_loss(mean, std, self.values(batch["value_inputs"]), batch, self.config)
 
 
-class TrackingPPOCollector(EnvStateCheckpoint, IterationMinibatches):
+class TrackingPPOCollector(EnvStateCheckpoint, UnrollCollector):
     """Serves `TrackingPPOLearner` minibatches (`IterationMinibatches.sample`): at the first
     loop step of every iteration it steps the humanoids ``ppo.unroll`` times with the current
-    policy (noise from (seed, iteration, rank)), computes GAE on the summed reward, then updates
-    the normalisers; the iteration's minibatches follow in an order from (seed, iteration,
-    epoch, rank)."""
+    policy (`UnrollCollector`, GAE on the summed reward), then updates the normalisers; the
+    iteration's minibatches follow in an order from (seed, iteration, epoch, rank)."""
 
     shuffle_stream = SHUFFLE_STREAM
+    rollout_stream = ROLLOUT_STREAM
 
     def __init__(self, env: TrackingEnv, learner: TrackingPPOLearner, layout: ObservationLayout,
                  config: PPOConfig, seed: int, rank: int = 0,
@@ -157,68 +147,35 @@ class TrackingPPOCollector(EnvStateCheckpoint, IterationMinibatches):
         self.iterations = self.episodes = self.episode_steps = self.steps_seen = 0
         self.episode_return = self.reward_sum = 0.0
 
-    @torch.no_grad()
-    def _collect(self, iteration: int) -> None:
-        env, learner, ppo, device = self.env, self.learner, self.ppo, self.device
-        steps, envs = ppo.unroll, env.num_envs
-        generator = torch.Generator().manual_seed(
-            stream_seed(self.seed, ROLLOUT_STREAM, iteration, self.rank))
-        raw = torch.empty(steps + 1, envs, self.layout.size)
-        policy_inputs = torch.empty(steps, envs, len(learner.policy.columns))
-        value_inputs = torch.empty(steps, envs, self.layout.size)
-        offsets = torch.empty(steps, envs, v2020.NU)
-        actions = torch.empty(steps, envs, v2020.NU)
-        log_prob = torch.empty(steps, envs)
-        values = torch.empty(steps + 1, envs)
-        rewards = torch.empty(steps, envs)
-        terminated = torch.empty(steps, envs, dtype=torch.bool)
-        truncated = torch.empty(steps, envs, dtype=torch.bool)
-        final_values = torch.zeros(steps, envs)
-        for t in range(steps):
-            tick = time.perf_counter()
-            raw[t] = torch.from_numpy(self.observations)
-            observed = raw[t].to(device)
-            inputs, value_input = learner.policy.normalise(observed), learner.value_norm(observed)
-            offset = learner.policy.pose_controls(observed)
-            mean, std = learner.policy.head(inputs, offset)
-            mean, std = mean.cpu(), std.cpu()
-            actions[t] = mean + std * torch.randn(envs, v2020.NU, generator=generator)
-            log_prob[t] = gaussian_log_prob(actions[t], mean, std)
-            values[t] = learner.values(value_input).cpu()
-            policy_inputs[t], value_inputs[t], offsets[t] = inputs.cpu(), value_input.cpu(), \
-                offset.cpu()
-            tock = time.perf_counter()
-            next_obs, reward, term, trunc, info = env.step(
-                actions[t].clamp(-1.0, 1.0).to(torch.float64).numpy())
-            rewards[t] = torch.from_numpy(reward * ppo.reward_scale)
-            terminated[t], truncated[t] = torch.from_numpy(term), torch.from_numpy(trunc)
-            if trunc.any():
-                rows = np.flatnonzero(trunc)
-                final = torch.from_numpy(
-                    observation_vector(info["final_observation"], self.layout)[rows])
-                final_values[t, rows] = learner.values(learner.value_norm(final.to(device))).cpu()
-            ended = term | trunc
-            self.episodes += int(ended.sum())
-            self.episode_steps += int(info["episode_length"].sum())
-            self.episode_return += float(info["episode_return"].sum())
-            self.reward_sum += float(reward.sum())
-            self.steps_seen += envs
-            self.observations = observation_vector(next_obs, self.layout)
-            self.inference_s += tock - tick
-            self.stepping_s += time.perf_counter() - tock
-        raw[steps] = torch.from_numpy(self.observations)
-        values[steps] = learner.values(learner.value_norm(raw[steps].to(device))).cpu()
-        advantages, returns = gae(rewards, values, terminated, truncated, final_values,
-                                  ppo.gamma, ppo.gae_lambda)
-        seen = raw[:-1].to(device)
-        learner.policy.norm.update(seen.index_select(-1, learner.policy.columns))
-        learner.value_norm.update(seen)
-        self.flat = {"policy_inputs": policy_inputs.flatten(0, 1),
-                     "value_inputs": value_inputs.flatten(0, 1),
-                     "offset": offsets.flatten(0, 1), "actions": actions.flatten(0, 1),
-                     "log_prob": log_prob.flatten(), "advantages": advantages.flatten(),
-                     "returns": returns.flatten()}
-        self.iterations += 1
+    def _act(self, observations: np.ndarray):
+        learner = self.learner
+        observed = torch.from_numpy(observations).to(self.device)
+        inputs, value_input = learner.policy.normalise(observed), learner.value_norm(observed)
+        offset = learner.policy.pose_controls(observed)
+        mean, std = learner.policy.head(inputs, offset)
+        value = learner.values(value_input).cpu()
+        stored = {"policy_inputs": inputs.cpu(), "value_inputs": value_input.cpu(),
+                  "offset": offset.cpu()}
+        return stored, mean.cpu(), std.cpu(), value
+
+    def _values_of(self, observations, rows: np.ndarray | None) -> Tensor:
+        if rows is not None:  # a final observation (a dict): the truncated rows
+            observations = observation_vector(observations, self.layout)[rows]
+        observed = torch.from_numpy(observations).to(self.device)
+        return self.learner.values(self.learner.value_norm(observed)).cpu()
+
+    def _observe(self, env_observations: dict) -> np.ndarray:
+        return observation_vector(env_observations, self.layout)
+
+    def _count(self, reward, terminated, truncated, info) -> None:
+        self.episodes += int((terminated | truncated).sum())
+        self.episode_steps += int(info["episode_length"].sum())
+        self.episode_return += float(info["episode_return"].sum())
+
+    def _seen(self, raw: Tensor) -> None:
+        seen = raw.to(self.device)
+        self.learner.policy.norm.update(seen.index_select(-1, self.learner.policy.columns))
+        self.learner.value_norm.update(seen)
 
     def log_extras(self) -> dict[str, float]:
         """Since the last call: seconds per iteration stepping the humanoids and in inference,
