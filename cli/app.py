@@ -17,6 +17,7 @@ from mocapkit.cli import (
     highlevel,
     humanoid,
     lowlevel,
+    plan,
     plot,
     run,
     sample,
@@ -69,6 +70,7 @@ app.command("rollout")(highlevel.rollout)
 app.command("lowlevel-report")(lowlevel.lowlevel_report)
 app.command("encode")(encode.encode)
 app.command("sample")(sample.sample)
+app.command("plan")(plan.plan)
 app.add_typer(run.app, name="run")
 app.command("quickstart")(humanoid.quickstart)
 

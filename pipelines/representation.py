@@ -274,7 +274,7 @@ def parse_context(spec: str) -> tuple[str, int]:
     return clip_id, int(frame)
 
 
-def _recorded_input(latents_path: str | None, key: str, flag: str, prior: str) -> str:
+def recorded_input(latents_path: str | None, key: str, flag: str, prior: str) -> str:
     """A path recorded in the manifest of the latents a prior was trained on."""
     if latents_path and (Path(latents_path) / "manifest.json").is_file():
         recorded = Dataset.open(latents_path).manifest.provenance.get(key)
@@ -289,9 +289,9 @@ def resolve_sample_config(config: SampleConfig) -> SampleConfig:
     ``context_frames`` from the prior's ``seq_len``."""
     prior_run = Path(config.prior).resolve()
     prior_config = read_run_config(prior_run, expect="prior", flag="--prior ")
-    vae = config.vae or _recorded_input(prior_config.latents, "encoder_run", "--vae",
+    vae = config.vae or recorded_input(prior_config.latents, "encoder_run", "--vae",
                                         str(prior_run))
-    data = config.data or _recorded_input(prior_config.latents, "source_dataset", "--data",
+    data = config.data or recorded_input(prior_config.latents, "source_dataset", "--data",
                                           str(prior_run))
     context_frames = config.context_frames or prior_config.model.seq_len
     if not 1 <= context_frames <= prior_config.model.seq_len:

@@ -17,7 +17,8 @@ from conftest import REPO
 
 runner = CliRunner()
 COMMANDS = ("convert", "merge", "inspect", "validate", "export", "doctor", "train", "encode",
-            "sample", "d4rl", "run", "quickstart", "plot", "compare", "rollout", "lowlevel-report")
+            "sample", "d4rl", "run", "quickstart", "plot", "compare", "rollout", "lowlevel-report",
+            "plan")
 
 
 def test_version():

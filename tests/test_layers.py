@@ -23,6 +23,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("mocapkit.rl",),
     ("mocapkit.offline",),
     ("mocapkit.highlevel",),
+    ("mocapkit.planning",),
     ("mocapkit.runs",),
     ("mocapkit.plots",),
     ("mocapkit.doctor",),

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from torch import distributions as D
 
 from mocapkit.models.prior import (
+    KVCache,
     LatentPrior,
     PriorConfig,
     TanhGaussianMixture,
@@ -155,3 +157,53 @@ def test_baselines_are_tanh_transformed_gaussians():
                                -fitted.log_prob(y) / 6)
     assert math.isclose(gaussian_baseline_nll_per_dim(torch.zeros(1, 1)).item(),
                         0.5 * math.log(2 * math.pi), abs_tol=1e-6)
+
+
+def _random_prior(seq_len: int = 8, heads: int = 2) -> LatentPrior:
+    torch.manual_seed(0)
+    prior = LatentPrior(PriorConfig(latent_dim=4, d_model=32, num_layers=2, num_heads=heads,
+                                    num_components=3, seq_len=seq_len)).eval()
+    with torch.no_grad():  # positions far from zero, so a shifted position would show
+        prior.position.normal_(0.0, 1.0)
+    return prior
+
+
+def test_cached_steps_give_the_mixtures_of_the_whole_context():
+    prior = _random_prior()
+    frames = torch.tanh(torch.randn(3, 8, 4))
+    whole = prior(frames)
+    cache = KVCache([], [])
+    first = prior.extend(frames[:, :3], cache)
+    parts = [first] + [prior.extend(frames[:, t:t + 1], cache) for t in range(3, 8)]
+    assert cache.length == 8
+    logits = torch.cat([part.logits for part in parts], dim=1)
+    means = torch.cat([part.means for part in parts], dim=1)
+    torch.testing.assert_close(logits, whole.logits, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(means, whole.means, atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="exceeds seq_len"):
+        prior.extend(frames[:, :1], cache)  # a ninth position does not exist
+
+
+def test_generate_with_the_cache_samples_what_recomputing_samples_also_when_the_window_slides():
+    prior = _random_prior(seq_len=8)
+    context = torch.tanh(torch.randn(5, 2, 4))
+    # 2 context + 14 generated frames: the window of 8 fills, then slides for 8 steps
+    cached = prior.generate(context, 14, 1.0, torch.Generator().manual_seed(4), std_scale=2.0,
+                            cache=True)
+    recomputed = prior.generate(context, 14, 1.0, torch.Generator().manual_seed(4),
+                                std_scale=2.0)
+    torch.testing.assert_close(cached, recomputed, atol=1e-5, rtol=1e-5)
+    assert not torch.equal(cached, prior.generate(context, 14, 1.0,
+                                                  torch.Generator().manual_seed(5)))
+
+
+def test_std_scale_replaces_the_temperature_on_the_stds_only():
+    logits = torch.tensor([[0.0, 3.0]])
+    means = torch.tensor([[[0.6], [-0.6]]])
+    mixture = TanhGaussianMixture(logits, means, torch.log(torch.full((1, 2, 1), 0.1)))
+    draws = torch.stack([mixture.sample(9.0, torch.Generator().manual_seed(s), std_scale=3.0)
+                         for s in range(2000)]).squeeze()
+    pre = torch.atanh(draws)
+    # logits / 9: the first component drawn 42 % of the time (not 5 %); stds 0.1 x 3 (not 9)
+    assert 0.37 < (pre > 0).float().mean() < 0.47
+    assert 0.26 < pre[pre > 0].std() < 0.34

@@ -111,10 +111,11 @@ class TanhGaussianMixture:
                                         self.log_stds[..., None, :, :])  # (..., K samples)
         return -(torch.softmax(self.logits, -1) * log_p).sum(-1)
 
-    def sample(self, temperature: float = 1.0, generator: torch.Generator | None = None
-               ) -> Tensor:
+    def sample(self, temperature: float = 1.0, generator: torch.Generator | None = None,
+               std_scale: float | None = None) -> Tensor:
         """(..., D) samples in (-1, 1). ``temperature`` divides the component logits and
-        scales the standard deviations; 0 takes the most likely component's mean."""
+        scales the standard deviations (``std_scale``, when given, scales them instead);
+        0 takes the most likely component's mean."""
         if temperature == 0:
             component = self.logits.argmax(-1)
             noise = 0.0
@@ -122,7 +123,8 @@ class TanhGaussianMixture:
             probs = torch.softmax(self.logits / temperature, -1)
             component = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1,
                                           generator=generator).reshape(probs.shape[:-1])
-            noise = temperature * torch.randn(self.means.shape[:-2] + self.means.shape[-1:],
+            scale = temperature if std_scale is None else std_scale
+            noise = scale * torch.randn(self.means.shape[:-2] + self.means.shape[-1:],
                                               generator=generator, dtype=self.means.dtype,
                                               device=self.means.device)
         index = component[..., None, None].expand(component.shape + (1, self.means.shape[-1]))
@@ -139,13 +141,41 @@ class CausalSelfAttention(nn.Module):
         self.out = nn.Linear(config.d_model, config.d_model)
         self.dropout = config.dropout
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, cache: "KVCache | None" = None, layer: int = 0) -> Tensor:
+        """Causal attention over (B, T, d) ``x``; with ``cache``, ``x`` is one new frame
+        (T = 1) that attends to the cached keys and values of ``layer`` too, and its own are
+        appended (an empty cache takes a whole causal context)."""
         b, t, d = x.shape
-        q, k, v = self.qkv(x).view(b, t, 3, self.num_heads, d // self.num_heads).unbind(2)
-        y = F.scaled_dot_product_attention(
-            q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), is_causal=True,
-            dropout_p=self.dropout if self.training else 0.0)
+        q, k, v = (part.transpose(1, 2) for part in
+                   self.qkv(x).view(b, t, 3, self.num_heads, d // self.num_heads).unbind(2))
+        causal = True
+        if cache is not None:
+            if layer < len(cache.keys):
+                if t != 1:
+                    raise ValueError("a cached step takes one new frame")
+                k = torch.cat((cache.keys[layer], k), dim=2)
+                v = torch.cat((cache.values[layer], v), dim=2)
+                cache.keys[layer], cache.values[layer] = k, v
+                causal = False  # the one query attends to every key before it
+            else:
+                cache.keys.append(k)
+                cache.values.append(v)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=causal,
+                                           dropout_p=self.dropout if self.training else 0.0)
         return self.out(y.transpose(1, 2).reshape(b, t, d))
+
+
+@dataclass
+class KVCache:
+    """Per layer, the attention keys and values (B, heads, T, d_model / heads) of the T frames
+    a `LatentPrior` has seen, at positions 0..T-1 (`LatentPrior.extend`)."""
+
+    keys: list[Tensor]
+    values: list[Tensor]
+
+    @property
+    def length(self) -> int:
+        return self.keys[0].shape[2] if self.keys else 0
 
 
 class Block(nn.Module):
@@ -159,8 +189,8 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, config.mlp_ratio * d), nn.GELU(),
                                  nn.Linear(config.mlp_ratio * d, d), nn.Dropout(config.dropout))
 
-    def forward(self, x: Tensor) -> Tensor:
-        x = x + self.attn(self.ln1(x))
+    def forward(self, x: Tensor, cache: KVCache | None = None, layer: int = 0) -> Tensor:
+        x = x + self.attn(self.ln1(x), cache, layer)
         return x + self.mlp(self.ln2(x))
 
 
@@ -180,12 +210,19 @@ class LatentPrior(nn.Module):
 
     def forward(self, context: Tensor) -> TanhGaussianMixture:
         """Mixture for the next latent at every position of (B, L, D) context in (-1, 1)."""
-        length = context.shape[1]
+        return self.extend(context, None)
+
+    def extend(self, frames: Tensor, cache: KVCache | None) -> TanhGaussianMixture:
+        """`forward` of (B, L, D) ``frames`` that follow the frames held in ``cache`` (at
+        positions ``cache.length`` on; one frame at a time once it holds any), whose keys
+        and values are appended: the same mixtures as `forward` on the whole context."""
+        start = 0 if cache is None else cache.length
+        length = start + frames.shape[1]
         if length > self.config.seq_len:
             raise ValueError(f"context of {length} frames exceeds seq_len {self.config.seq_len}")
-        x = self.embed(context) + self.position[:length]
-        for block in self.blocks:
-            x = block(x)
+        x = self.embed(frames) + self.position[start:length]
+        for layer, block in enumerate(self.blocks):
+            x = block(x, cache, layer)
         out = self.head(self.ln(x))
         k, dim = self.config.num_components, self.config.latent_dim
         logits, means, log_stds = out.split((k, k * dim, k * dim), dim=-1)
@@ -218,16 +255,29 @@ class LatentPrior(nn.Module):
 
     @torch.no_grad()
     def generate(self, context: Tensor, steps: int, temperature: float = 1.0,
-                 generator: torch.Generator | None = None) -> Tensor:
+                 generator: torch.Generator | None = None, std_scale: float | None = None,
+                 cache: bool = False) -> Tensor:
         """Continue (B, L, D) context latents in (-1, 1) by ``steps`` frames sampled
-        autoregressively (context window: the last ``seq_len`` frames) -> (B, steps, D)."""
-        frames = context
-        out = []
+        autoregressively (context window: the last ``seq_len`` frames) -> (B, steps, D).
+        ``temperature`` and ``std_scale``: `TanhGaussianMixture.sample`.
+
+        With ``cache`` each new frame attends to the cached keys and values of the frames
+        before it instead of recomputing them (the same mixtures to float rounding; the planner
+        uses it). Once the window is full it slides, and the positions being learned and
+        absolute, every frame's keys change: each step past ``seq_len`` frames then recomputes
+        the window. Without it (the default, which the high-level integrations' recorded
+        figures were made with) every step recomputes the window."""
+        window = self.config.seq_len
+        frames, kv, out = context, None, []
         for _ in range(steps):
-            mixture = self(frames[:, -self.config.seq_len:])
+            if not cache or kv is None or frames.shape[1] > window:
+                kv = KVCache([], []) if cache else None
+                mixture = self.extend(frames[:, -window:], kv)
+            else:
+                mixture = self.extend(frames[:, -1:], kv)
             last = TanhGaussianMixture(mixture.logits[:, -1], mixture.means[:, -1],
                                        mixture.log_stds[:, -1])
-            nxt = last.sample(temperature, generator)[:, None]
+            nxt = last.sample(temperature, generator, std_scale)[:, None]
             out.append(nxt)
             frames = torch.cat((frames, nxt), dim=1)
         return torch.cat(out, dim=1)

@@ -1,0 +1,1 @@
+"""Planning with the latent prior: `planner` (App. F), used by `mocapkit plan`."""
