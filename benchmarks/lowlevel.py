@@ -9,7 +9,7 @@ policy inference (acting) and learning (the loss, backward and Adam: the loop's 
 The baseline is the environment stepped with random actions, resets included.
 
 Clips are synthetic (`mocapkit.sources.synthetic`) unless ``--data`` names a motion dataset.
-With ``--processes N`` (default 2) the cpu preset (PPO, 2 x 512, 64 humanoids per process) is
+With ``--processes N`` (default 2) the cpu preset (PPO, 2 x 512, 128 humanoids per process) is
 also timed in one process and in N gloo DDP processes (``one_process_samples_per_s``,
 ``two_process_samples_per_s``, ``process_speedup``: the issue's target is >= 1.8x on 2 cores).
 Usage: ``python benchmarks/lowlevel.py [--envs 16] [--updates 20] [--sizes 256,1024]
@@ -155,12 +155,13 @@ def main() -> None:
         result[f"mlp_4x{hidden}"]["vs_env_alone"] = round(
             figures["env_samples_per_s"] / result["env_alone_sps"], 3)
     if args.processes:
-        steps = 20 * (args.warmup + args.updates)  # PPO iterations of 20 minibatch steps
-        cpu = lowlevel_preset("cpu", steps=steps, latent_dim=LATENT_DIM, log_every=20,
-                              checkpoint_every=10**9, eval_every=0, device="cpu",
+        per = lowlevel_preset("cpu").ppo.steps_per_iteration  # minibatch steps per iteration
+        steps = per * (args.warmup + args.updates)
+        cpu = lowlevel_preset("cpu", steps=steps, latent_dim=LATENT_DIM, log_every=per,
+                              checkpoint_every=per * 10**6, eval_every=0, device="cpu",
                               eval_envs=args.clips, threads=1, bc_steps=0)
-        one = processes_samples_per_s(clips, latents, cpu, 1, 20 * args.warmup)
-        many = processes_samples_per_s(clips, latents, cpu, args.processes, 20 * args.warmup)
+        one = processes_samples_per_s(clips, latents, cpu, 1, per * args.warmup)
+        many = processes_samples_per_s(clips, latents, cpu, args.processes, per * args.warmup)
         result.update({"one_process_samples_per_s": round(one, 1),
                        f"{'two' if args.processes == 2 else args.processes}_process_samples_per_s":
                            round(many, 1),
@@ -186,7 +187,8 @@ def main() -> None:
     if args.processes:
         key = next(k for k in result if k.endswith("_process_samples_per_s")
                    and not k.startswith("one"))
-        print(f"cpu preset (PPO 2x512, 64 envs per process): 1 process "
+        print(f"cpu preset (PPO 2x512, {lowlevel_preset('cpu').batch_size} envs per process): "
+              f"1 process "
               f"{result['one_process_samples_per_s']:.0f} samples/s, {args.processes} processes "
               f"{result[key]:.0f} ({result['process_speedup']:.2f}x; target >= 1.8x)")
 

@@ -66,6 +66,10 @@ def train_lowlevel(
                                                      "episode (paper: 0.3)."),
     init_std: float = typer.Option(None, "--init-std", min=0.0, help="Initial action "
                                    "standard deviation (V-MPO: 0.3, cpu preset: 0.2)."),
+    assist_iterations: int = typer.Option(None, "--assist-iterations", min=0, help="PPO: "
+                                          "iterations over which a training-only root "
+                                          "wrench toward the reference anneals from full to "
+                                          "none (a balance curriculum; default 0: none)."),
     epsilon_alpha_mu: float = typer.Option(None, "--kl-mean-bound", min=0.0, help="V-MPO: "
                                            "bound on the mean part of KL(pi_old || pi)."),
     epsilon_alpha_sigma: float = typer.Option(None, "--kl-std-bound", min=0.0, help="V-MPO: "
@@ -107,7 +111,7 @@ def train_lowlevel(
         layers=layers, policy=policy, latent_offset=latent_offset, time_limit=time_limit,
         checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
         keep_checkpoints=keep_checkpoints, threads=threads,
-        termination_threshold=termination_threshold,
+        termination_threshold=termination_threshold, assist_iterations=assist_iterations,
         **{"ppo.unroll" if ppo else "vmpo.unroll": unroll,
            "ppo.init_std" if ppo else "vmpo.init_std": init_std,
            "vmpo.target_update_period": target_update_period,

@@ -65,7 +65,7 @@ def track_clip_start(policy: LowLevelPolicy, clips: Sequence[Clip],
                      latents: Sequence[np.ndarray], seconds: float) -> list[Episode]:
     """One episode per clip from its first frame, acting with the policy's mean until it
     terminates, the clip ends or ``seconds`` pass; the simulated qpos."""
-    config = dataclasses.replace(policy.config.env_config(), time_limit=seconds)
+    config = dataclasses.replace(policy.config.eval_env_config(), time_limit=seconds)
     env = TrackingEnv(clips, len(clips), config, latents=latents)
     observations = env.reset_at(np.arange(len(clips)), np.zeros(len(clips), np.int64))
     trajectory = [env.physics.state.qpos.copy()]
@@ -214,7 +214,7 @@ def lowlevel_report(policy: LowLevelPolicy, clips: Sequence[Clip],
     the simulated ``motion`` dataset ``out``/motion; returns report.json's content."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env_config = policy.config.env_config()
+    env_config = policy.config.eval_env_config()
     actor = _actor(policy)
     per_clip = {clip.clip_id: evaluate_tracking(actor, [clip], [latent], env_config,
                                                 policy.layout, episodes_per_clip, seconds,

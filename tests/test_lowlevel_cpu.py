@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
 import test_vmpo
 import torch
+import torch.multiprocessing as mp
 from test_vmpo import LATENT_DIM, write_datasets
 
 from mocapkit.envs.physics import joint_targets_to_controls
@@ -27,9 +29,12 @@ from mocapkit.rl.lowlevel import (
 from mocapkit.rl.policy import load_lowlevel
 from mocapkit.rl.rollout import evaluate_tracking, observation_vector
 from mocapkit.rl.tracking_ppo import TrackingPPOCollector, TrackingPPOLearner
+from mocapkit.train.distributed import setup_distributed, teardown_distributed
+from mocapkit.train.run_dir import load_checkpoint
 from mocapkit.train.trainer import train
 
 from cli_helpers import read_log
+from conftest import free_port
 
 clips, latents = test_vmpo.clips, test_vmpo.latents  # the same module-scoped fixtures
 
@@ -183,3 +188,68 @@ def test_lowlevel_report_writes_its_figures_pictures_and_motion(clips, tmp_path)
     again = CliRunner().invoke(app, ["lowlevel-report", str(run), "--data", str(data),
                                      "--out", str(out)])
     assert again.exit_code == 2 and "exists and is not empty" in again.output
+
+
+def _ppo_worker(rank: int, world_size: int, port: int, runs: list, clips, latents) -> None:
+    """Train each (out, config, resume) of ``runs`` in turn on this rank."""
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world_size), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    ctx = setup_distributed("cpu")
+    for out, config, resume in runs:
+        train(fit_lowlevel, config, LowLevelData(clips, latents), out, resume=resume, ctx=ctx)
+    teardown_distributed()
+
+
+@pytest.mark.slow
+def test_a_resumed_two_process_ppo_run_continues_exactly(clips, latents, tmp_path):
+    config = tiny_cpu(eval_every=0)
+    straight, parts = str(tmp_path / "straight"), str(tmp_path / "parts")
+    first_half = dataclasses.replace(config, steps=4)
+    mp.spawn(_ppo_worker, args=(2, free_port(), [(straight, config, False),
+                                                 (parts, first_half, False)], clips, latents),
+             nprocs=2, join=True)
+    (tmp_path / "parts" / "checkpoints" / "final.pt").unlink()  # as if stopped at step 4
+    mp.spawn(_ppo_worker, args=(2, free_port(), [(parts, config, True)], clips, latents),
+             nprocs=2, join=True)
+    a = load_checkpoint(tmp_path / "straight" / "checkpoints" / "final.pt")
+    b = load_checkpoint(tmp_path / "parts" / "checkpoints" / "final.pt")
+    for name in a["model"]:
+        assert torch.equal(a["model"][name], b["model"][name]), name
+    envs = [state["env"]["physics"] for state in b["rank_states"]]
+    assert len(envs) == 2 and not torch.equal(torch.as_tensor(envs[0]),
+                                              torch.as_tensor(envs[1]))
+    losses = [[row["loss"] for row in read_log(tmp_path / name)] for name in ("straight",
+                                                                           "parts")]
+    assert losses[0] == losses[1]
+
+
+def test_the_root_assist_holds_humanoids_up_and_anneals_to_nothing(clips, latents):
+    config = tiny_cpu(assist_iterations=4)
+    ended = {}
+    for scale in (0.0, 1.0):
+        env = TrackingEnv(clips, 6, config.env_config(), latents=latents, seed=0)
+        env.reset()
+        env.assist = scale
+        count, refs = 0, env.references
+        for _ in range(60):  # the reference poses as targets: alone they fall within ~1 s
+            rows = refs.rows(env.clip_index, np.minimum(env.time_step + 2,
+                                                        refs.last_step[env.clip_index]))
+            controls = joint_targets_to_controls(refs.get("joints", rows), env.physics.index)
+            *_, terminated, _, _ = env.step(controls.clip(-1.0, 1.0))
+            count += int(terminated.sum())
+        ended[scale] = count
+        root = env.physics.index.root_body
+        applied = np.abs(env.physics.datas[0].xfrc_applied[root]).sum()
+        assert (applied > 0) == (scale > 0)
+    assert ended[1.0] < ended[0.0] / 2, ended
+    learner, layout = build_learner(config)
+    env = TrackingEnv(clips, 2, config.env_config(), latents=latents, seed=0)
+    collector = TrackingPPOCollector(env, learner, layout, learner.config, 0,
+                                     assist_iterations=4)
+    scales = []
+    for iteration in (0, 2, 4, 5):
+        collector._collect(iteration)
+        scales.append(env.assist)
+    assert scales == [1.0, 0.5, 0.0, 0.0]
+    assert np.abs(env.physics.datas[0].xfrc_applied).sum() == 0  # cleared once it reached 0

@@ -35,6 +35,7 @@ import numpy as np
 
 from mocapkit.clip import Clip
 from mocapkit.envs import observations as obs_lib
+from mocapkit.envs.assist import root_assist_wrench
 from mocapkit.envs.physics import HumanoidBatch, PhysicsState
 from mocapkit.envs.references import ReferenceClips
 from mocapkit.envs.rewards import REWARD_TERMS, comic_reward_terms, tracking_error
@@ -163,6 +164,9 @@ class TrackingEnv:
         """(N,) reference frame t (within the clip) of each humanoid's last observation."""
         self.episode_step = np.zeros(num_envs, dtype=np.int64)
         self._episode_return = np.zeros(num_envs)
+        self.assist = 0.0
+        """Scale of the balance curriculum's root wrench (`envs.assist`; 0: none, the task)."""
+        self._assisted = False
 
     # ----------------------------------------------------------------------------- spaces
     @functools.cached_property
@@ -234,6 +238,7 @@ class TrackingEnv:
             getattr(self, name)[:] = np.asarray(state[name])
         self._episode_return[:] = np.asarray(state["episode_return"])
         self._rng.bit_generator.state = state["rng"]
+        self._assisted = True  # the restored applied forces are re-set at the next step
 
     # ----------------------------------------------------------------------------- stepping
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
@@ -261,6 +266,7 @@ class TrackingEnv:
         if actions.shape != (self.num_envs, self.action_size):
             raise UsageError(f"actions must be ({self.num_envs}, {self.action_size}), "
                              f"got {actions.shape}")
+        self._apply_assist()
         diverged = self.physics.step(actions, self.substeps,
                                      self.config.exact_acceleration_sensors)
         self.time_step += 1
@@ -311,6 +317,24 @@ class TrackingEnv:
             for name, value in fresh.items():
                 obs[name][finished] = value
         return obs, reward, terminated, truncated, info
+
+    def _apply_assist(self) -> None:
+        """Set (or clear) the root wrench of the balance curriculum (`assist`) for this step:
+        toward the reference frame t + 1 that the step is compared with."""
+        root, scale = self.physics.index.root_body, self.assist
+        if scale <= 0.0 and not self._assisted:
+            return
+        wrench = np.zeros((self.num_envs, 6))
+        if scale > 0.0:
+            refs = self.references
+            rows = refs.rows(self.clip_index, np.minimum(self.time_step + 1,
+                                                         refs.last_step[self.clip_index]))
+            wrench = root_assist_wrench(self.physics.state, refs.get("position", rows),
+                                        refs.get("quaternion", rows),
+                                        refs.get("velocity", rows), scale)
+        for env, data in enumerate(self.physics.datas):
+            data.xfrc_applied[root] = wrench[env]
+        self._assisted = scale > 0.0
 
     # ----------------------------------------------------------------------------- observing
     def _observe(self, state: PhysicsState, walker: dict[str, np.ndarray] | None = None,

@@ -85,6 +85,7 @@ class LowLevelTrainConfig(TrainConfig):
     latent_dim: int | None = None  # size of the reference latents (set from --latents)
     latent_offset: int = 1  # k of z_{t+k}
     termination_threshold: float = 0.3
+    eval_termination_threshold: float = 0.3  # the evaluations' (dm_control's and the paper's)
     time_limit: float | None = None  # seconds; None: episodes end at failure or clip end
     min_steps: int = 10  # shortest possible episode (starts leave room for it)
     comic_latent_dim: int = 60  # comic policy: size of the encoder's latent
@@ -100,12 +101,14 @@ class LowLevelTrainConfig(TrainConfig):
     residual_actions: bool = True  # ppo: actions relative to the current pose (`tracking_ppo`)
     bc_steps: int = 0  # ppo: steps pretraining the policy on the references (`tracking_ppo`)
     bc_lead: int = 2  # ppo: frames ahead of the reference pose that pretraining aims at
+    assist_iterations: int = 0  # ppo: iterations the root assist (`envs.assist`) anneals over
     preset: str | None = None  # the defaults started from: paper | cpu (`LOWLEVEL_PRESETS`)
 
     kind: typing.ClassVar[str] = "lowlevel"
     ADDED_DEFAULTS: typing.ClassVar[dict[str, Any]] = {
         "algorithm": "vmpo", "residual_actions": True, "bc_steps": 0, "bc_lead": 2,
         "preset": None, "eval_episodes": 32, "eval_seconds": 10.0,
+        "eval_termination_threshold": 0.3, "assist_iterations": 0,
         "ppo": dataclasses.asdict(PPOConfig(unroll=32, epochs=5, minibatches=4, gamma=0.95,
                                             reward_scale=1.0, init_std=0.1)),
     }
@@ -123,11 +126,15 @@ class LowLevelTrainConfig(TrainConfig):
                      preset=optional(one_of(*LOWLEVEL_PRESETS)),
                      hidden=at_least(1), layers=at_least(1),
                      latent_dim=optional(at_least(1)), latent_offset=at_least(0),
-                     termination_threshold=above(0.0), time_limit=optional(above(0.0)),
+                     termination_threshold=above(0.0),
+                     eval_termination_threshold=above(0.0), time_limit=optional(above(0.0)),
                      min_steps=at_least(1), comic_latent_dim=at_least(1), eval_envs=at_least(1),
                      eval_episodes=at_least(1), eval_seconds=above(0.0), bc_steps=at_least(0),
+                     assist_iterations=at_least(0),
                      bc_lead=at_least(1))
 
+        if self.assist_iterations and self.algorithm != "ppo":
+            raise UsageError("--assist-iterations needs the PPO recipe (--preset cpu)")
         if self.algorithm == "ppo":
             if self.policy != "vmpo-latent":
                 raise UsageError("--policy-kind comic trains with V-MPO only (--preset paper)")
@@ -149,6 +156,12 @@ class LowLevelTrainConfig(TrainConfig):
                                  min_steps=self.min_steps, time_limit=self.time_limit,
                                  reference_observations=references)
 
+    def eval_env_config(self) -> TrackingEnvConfig:
+        """`env_config` with the evaluations' termination threshold (0.3 unless set: a run
+        trained with a looser one is still measured as the paper measures)."""
+        return dataclasses.replace(self.env_config(),
+                                   termination_threshold=self.eval_termination_threshold)
+
 
 LOWLEVEL_PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
@@ -158,9 +171,9 @@ LOWLEVEL_PRESETS: dict[str, dict[str, Any]] = {
         "vmpo.gamma": 0.95, "vmpo.unroll": 32,
     },
     "cpu": {
-        "algorithm": "ppo", "batch_size": 64, "hidden": 512, "layers": 2, "lr": 1e-4,
-        "ppo.init_std": 0.2,
-        "steps": 20 * 5000, "checkpoint_every": 20 * 50, "eval_every": 20 * 50,
+        "algorithm": "ppo", "batch_size": 128, "hidden": 512, "layers": 2, "lr": 1e-4,
+        "ppo.init_std": 0.2, "ppo.epochs": 3,
+        "steps": 12 * 5000, "checkpoint_every": 12 * 50, "eval_every": 12 * 50,
         "residual_actions": True, "bc_steps": 2000,
     },
 }
@@ -169,7 +182,7 @@ defaults. ``paper``: the paper's public config (V-MPO, 4 x 1024, 160 trajectorie
 per update, lr 1e-4, KL bounds eta 0.1 / mu 0.1 / sigma 1e-5, every dual starting at 1.0, gamma
 0.95). ``cpu``: PPO (`tracking_ppo`) with normalised inputs, actions relative to the current
 pose and 2,000 steps of pretraining on reference-following controls, on 2 x 512 ELU networks,
-64 humanoids x 32 steps per iteration, 5 epochs of 4 minibatches, lr 1e-4, initial action std
+128 humanoids x 32 steps per iteration, 3 epochs of 4 minibatches, lr 1e-4, initial action std
 0.2 (docs/lowlevel.md: the pilots behind each choice)."""
 
 
@@ -254,14 +267,15 @@ class LowLevelEvaluation:
 
     def actor(self, actor) -> dict[str, float]:
         config, data = self.config, self.data
-        figures = evaluate_from_clip_starts(actor, data.clips, data.latents, config.env_config(),
+        env_config = config.eval_env_config()
+        figures = evaluate_from_clip_starts(actor, data.clips, data.latents, env_config,
                                             self.layout, config.eval_envs)
         sets = [("tracking", data.clips, data.latents, config.eval_episodes)]
         if data.val_clips:
             sets.append(("heldout", data.val_clips, data.val_latents,
                          max(len(data.val_clips), config.eval_episodes // 2)))
         for prefix, clips, latents, episodes in sets:
-            tracking = evaluate_tracking(actor, clips, latents, config.env_config(), self.layout,
+            tracking = evaluate_tracking(actor, clips, latents, env_config, self.layout,
                                          episodes, config.eval_seconds, seed=config.seed,
                                          max_envs=config.eval_envs)
             figures.update({f"{prefix}_{k}": v for k, v in tracking.items()})
@@ -291,7 +305,7 @@ def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: 
             pretrain_on_references(learner, env, layout, config.bc_steps, config.bc_lead,
                                    stream_seed(config.seed, BC_STREAM, ctx.rank))
         collector = TrackingPPOCollector(env, learner, layout, learner.config, config.seed,
-                                         ctx.rank, ctx.device)
+                                         ctx.rank, ctx.device, config.assist_iterations)
         result = train_loop(learner, callable_batches(collector.sample), config, run, ctx,
                             provenance=data.provenance, validate=validate, state=collector,
                             log_extras=collector.log_extras)

@@ -133,9 +133,10 @@ class TrackingPPOCollector(EnvStateCheckpoint, UnrollCollector):
 
     def __init__(self, env: TrackingEnv, learner: TrackingPPOLearner, layout: ObservationLayout,
                  config: PPOConfig, seed: int, rank: int = 0,
-                 device: torch.device = torch.device("cpu")):
+                 device: torch.device = torch.device("cpu"), assist_iterations: int = 0):
         self.env, self.learner, self.layout, self.ppo = env, learner, layout, config
         self.seed, self.rank, self.device = seed, rank, device
+        self.assist_iterations = assist_iterations
         self.samples_per_iteration = env.num_envs * config.unroll
         self.observations = observation_vector(env.reset(), layout)
         self.flat: dict[str, Tensor] = {}
@@ -146,6 +147,13 @@ class TrackingPPOCollector(EnvStateCheckpoint, UnrollCollector):
         self.stepping_s = self.inference_s = 0.0
         self.iterations = self.episodes = self.episode_steps = self.steps_seen = 0
         self.episode_return = self.reward_sum = 0.0
+
+    def _collect(self, iteration: int) -> None:
+        """`UnrollCollector._collect`, with the balance curriculum's root wrench (`envs.assist`)
+        annealed linearly from 1 to 0 over the first ``assist_iterations`` iterations."""
+        if self.assist_iterations:
+            self.env.assist = max(0.0, 1.0 - iteration / self.assist_iterations)
+        super()._collect(iteration)
 
     def _act(self, observations: np.ndarray):
         learner = self.learner
