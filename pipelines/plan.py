@@ -54,6 +54,12 @@ def _episode_path(out: Path, index: int) -> Path:
 def plan_stage(config: PlanConfig, progress=None) -> dict[str, Any]:
     """Run the missing episodes of ``config`` and write OUT's results; returns metrics.json."""
     goal_task(config.task)
+    for flag, value in (("--prior", config.prior), ("--vae", config.vae),
+                        ("--lowlevel", config.lowlevel)):
+        if value == "shipped" and not Path(value).exists():
+            raise UsageError(f"{flag} shipped: no humanoid controller, VAE or prior ships yet "
+                             "(the low level has not reached its floor: docs/lowlevel.md); "
+                             "give a run directory")
     out = Path(config.out)
     prior = load_run(config.prior, expect="prior", flag="--prior ")
     vae_path = config.vae or recorded_input(prior.config.latents, "encoder_run", "--vae",

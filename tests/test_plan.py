@@ -179,3 +179,10 @@ def test_latent_control_drives_a_goal_task_through_the_low_level(models):
     by_hand = twin.step(expected.numpy())[0]
     np.testing.assert_array_equal(observed["targets"], by_hand["targets"])
     assert observed["joints_pos"].shape == (2, 56) and reward.shape == (2,)
+
+
+def test_shipped_is_a_clear_error_while_nothing_ships(tmp_path):
+    result = runner.invoke(app, ["plan", "--task", "gotosphere", "--prior", "shipped",
+                                 "--out", str(tmp_path / "plan")])
+    assert result.exit_code == 2
+    assert "no humanoid controller, VAE or prior ships yet" in " ".join(result.output.split())
