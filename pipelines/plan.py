@@ -22,7 +22,7 @@ from mocapkit.kinematics import motion_arrays, v2020
 from mocapkit.outputs import install_staged_dir, make_staging_dir, writes
 from mocapkit.pipelines.representation import open_dataset, recorded_input
 from mocapkit.planning.episodes import EpisodeResult, run_episode
-from mocapkit.planning.planner import LatentPlanner, PlannerConfig, max_root_speed
+from mocapkit.planning.planner import LatentPlanner, Plan, PlannerConfig, max_root_speed
 from mocapkit.plots.motion import _new_figure, _save
 from mocapkit.runs import load_run, read_run_config
 from mocapkit.shards.writer import DatasetWriter
@@ -149,8 +149,6 @@ def _save_episode(path: Path, result: EpisodeResult) -> None:
 
 
 def _load_episode(path: Path) -> EpisodeResult:
-    from mocapkit.planning.planner import Plan
-
     with np.load(path) as saved:
         plan = Plan(0, 0, np.zeros((0,)), saved["plan_paths"], np.zeros((0, v2020.NQ)),
                     saved["plan_scores"], int(saved["plan_best"]))

@@ -83,7 +83,7 @@ def test_gototargets_counts_goals_and_shows_the_next_one_at_once():
 def test_the_task_start_stands_on_its_feet_and_feeds_the_low_level():
     env = HumanoidTaskEnv(3, seed=0, start_noise=False)
     env.reset()
-    assert (env.lower_neck[:, 2] > FALL_HEIGHT + 0.4).all()
+    assert (env.lower_neck[:, 2] > FALL_HEIGHT + 0.4).all() and not env.fallen.any()
     feet = [data.ncon for data in env.physics.datas]
     assert min(feet) >= 2  # both feet touch the floor
     noisy = HumanoidTaskEnv(3, seed=0)
@@ -95,6 +95,9 @@ def test_the_task_start_stands_on_its_feet_and_feeds_the_low_level():
         assert observations[name].shape == (3, size)
     ahead = env.xy_offset_to(env.qpos[:, :2] + [[1.0, 0.0]] * 3)  # it faces +x
     np.testing.assert_allclose(ahead, [[1.0, 0.0]] * 3, atol=1e-6)
+    for _ in range(40):  # mid-range pose targets: it falls
+        env.step(np.zeros((3, 56)))
+    assert env.fallen.all()
 
 
 @pytest.fixture(scope="module")

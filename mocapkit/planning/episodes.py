@@ -5,7 +5,7 @@ Falling does not end an episode (the paper's "C" variants)."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -28,12 +28,7 @@ class EpisodeResult:
     goals: np.ndarray
     reached_at: list[int]
     first_plan: Plan
-    seconds: float = 0.0
-    extra: dict = field(default_factory=dict)
-
-    @property
-    def steps(self) -> int:
-        return len(self.qpos) - 1
+    seconds: float = 0.0  # wall time the episode took
 
     def steps_to_first_goal(self) -> int | None:
         return self.reached_at[0] if self.reached_at else None

@@ -154,6 +154,8 @@ class LatentPlanner:
         self.generator = torch.Generator().manual_seed(config.seed)
 
     def reseed(self, seed: int) -> None:
+        """Seed the candidates' sampling (each episode reseeds: episodes do not depend on the
+        ones before them)."""
         self.generator.manual_seed(seed)
 
     @torch.no_grad()
