@@ -20,7 +20,7 @@ from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, read_json, write_json_atomic
 from mocapkit.kinematics import motion_arrays, v2020
 from mocapkit.outputs import install_staged_dir, make_staging_dir, writes
-from mocapkit.pipelines.representation import open_dataset, recorded_input
+from mocapkit.pipelines.representation import check_prior_of_vae, open_dataset, recorded_input
 from mocapkit.planning.episodes import EpisodeResult, run_episode
 from mocapkit.planning.planner import LatentPlanner, Plan, PlannerConfig, max_root_speed
 from mocapkit.plots.motion import _new_figure, _save
@@ -53,7 +53,7 @@ def _episode_path(out: Path, index: int) -> Path:
 @writes("config.out")
 def plan_stage(config: PlanConfig, progress=None) -> dict[str, Any]:
     """Run the missing episodes of ``config`` and write OUT's results; returns metrics.json."""
-    goal_task(config.task)
+    task = goal_task(config.task)
     for flag, value in (("--prior", config.prior), ("--vae", config.vae),
                         ("--lowlevel", config.lowlevel)):
         if value == "shipped" and not Path(value).exists():
@@ -65,6 +65,7 @@ def plan_stage(config: PlanConfig, progress=None) -> dict[str, Any]:
     vae_path = config.vae or recorded_input(prior.config.latents, "encoder_run", "--vae",
                                              str(config.prior))
     vae = load_run(vae_path, expect="vae", flag="--vae ")
+    check_prior_of_vae(prior, vae, config.prior, str(vae_path))
     speed = config.max_root_speed
     if speed is None:
         data = read_run_config(vae_path, expect="vae", flag="--vae ").data
@@ -86,7 +87,6 @@ def plan_stage(config: PlanConfig, progress=None) -> dict[str, Any]:
                                    max_root_speed=speed, out=str(out.resolve()))
     _check_same_job(out, resolved)
     planner = LatentPlanner(vae.model, prior.model, config.planner, speed, vae.config.model.dt)
-    task = goal_task(config.task)
     for index in range(config.episodes):
         path = _episode_path(out, index)
         if path.exists():

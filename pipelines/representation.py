@@ -305,18 +305,24 @@ def resolve_sample_config(config: SampleConfig) -> SampleConfig:
                                context_frames=context_frames, formats=tuple(config.formats))
 
 
-def check_sample_provenance(prior: TrainedRun, vae: TrainedRun, dataset: Dataset,
-                            prior_run: str, vae_run: str) -> None:
-    """The prior must be trained on latents of this VAE, encoding this dataset."""
+def check_prior_of_vae(prior: TrainedRun, vae: TrainedRun, prior_run: str, vae_run: str
+                       ) -> None:
+    """The prior must be trained on latents of this VAE (and of its size)."""
     _run_provenance_check(prior.provenance,
                           {provenance.ENCODER_CHECKPOINT: vae.checkpoint_sha256},
                           f"prior {prior_run}", f"VAE {vae_run}")
-    _run_provenance_check(prior.provenance,
-                          {provenance.DATA_MANIFEST: dataset.manifest_sha256 or ""},
-                          f"prior {prior_run}", f"dataset {dataset.root}")
     if prior.config.model.latent_dim != vae.config.model.latent_dim:
         raise ProvenanceError(f"prior {prior_run} models {prior.config.model.latent_dim}-d "
                               f"latents, VAE {vae_run} has {vae.config.model.latent_dim}")
+
+
+def check_sample_provenance(prior: TrainedRun, vae: TrainedRun, dataset: Dataset,
+                            prior_run: str, vae_run: str) -> None:
+    """The prior must be trained on latents of this VAE, encoding this dataset."""
+    check_prior_of_vae(prior, vae, prior_run, vae_run)
+    _run_provenance_check(prior.provenance,
+                          {provenance.DATA_MANIFEST: dataset.manifest_sha256 or ""},
+                          f"prior {prior_run}", f"dataset {dataset.root}")
 
 
 @writes("config.out")

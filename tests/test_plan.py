@@ -189,3 +189,17 @@ def test_shipped_is_a_clear_error_while_nothing_ships(tmp_path):
                                  "--out", str(tmp_path / "plan")])
     assert result.exit_code == 2
     assert "no humanoid controller, VAE or prior ships yet" in " ".join(result.output.split())
+
+
+@pytest.mark.slow
+def test_a_vae_that_did_not_make_the_prior_s_latents_is_refused(models, tmp_path):
+    other = tmp_path / "other-vae"
+    trained = runner.invoke(app, ["train", "vae", "--data", str(models / "data"), "--out",
+                                  str(other), "--steps", "2", "--batch-size", "4", "--window",
+                                  "32", "--channels", "16", "--seed", "5", "--device", "cpu"])
+    assert trained.exit_code == 0, trained.output
+    result = runner.invoke(app, ["plan", "--task", "gotosphere", "--prior",
+                                 str(models / "prior"), "--vae", str(other), "--out",
+                                 str(tmp_path / "plan"), "--episode-steps", "8"])
+    assert result.exit_code == 1 and "VAE" in result.output, result.output
+    assert not (tmp_path / "plan").exists()
