@@ -189,16 +189,18 @@ def _filmstrip_figure(episodes: list[Episode], clips: Sequence[Clip], out: Path,
     return _save(figure, out)
 
 
-def _write_motion(episodes: list[Episode], out: Path) -> None:
+def write_motion(episodes: Sequence[Episode], out: Path, source: dict[str, Any],
+                 config: dict[str, Any]) -> None:
+    """The ``motion`` dataset ``out`` of ``episodes`` (a clip each, its label the clip id,
+    those under two frames left out), each clip's provenance ``source``."""
     model, _ = v2020.shared_model()
-    with DatasetWriter(out, "motion", motion_arrays.MOTION_ARRAYS,
-                       config={"lowlevel_report": True}) as writer:
+    with DatasetWriter(out, "motion", motion_arrays.MOTION_ARRAYS, config=config) as writer:
         for episode in episodes:
             if len(episode.qpos) < 2:
                 continue
             arrays = motion_arrays.motion_arrays(episode.qpos, episode.dt, model)
             writer.add(Clip(clip_id=episode.label, dt=episode.dt, arrays=arrays,
-                            source={"simulated": True}, report={}, license="", citation=""))
+                            source=source, report={}, license="", citation=""))
 
 
 def _summary(values: np.ndarray) -> dict[str, float]:
@@ -240,7 +242,7 @@ def lowlevel_report(policy: LowLevelPolicy, clips: Sequence[Clip],
     episodes = [dataclasses.replace(e, label=f"{e.label}_tracked") for e in tracked] + [
         dataclasses.replace(e, label=f"{kind.split()[0]}_{e.label}")
         for kind, group in walked.items() for e in group]
-    _write_motion(episodes, out / "motion")
+    write_motion(episodes, out / "motion", {"simulated": True}, {"lowlevel_report": True})
     report = {
         "per_clip": per_clip,
         "random_walks": {kind: {

@@ -14,18 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from mocapkit.clip import Clip
 from mocapkit.envs.goal_tasks import goal_task
 from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, read_json, write_json_atomic
-from mocapkit.kinematics import motion_arrays, v2020
+from mocapkit.kinematics import v2020
 from mocapkit.outputs import install_staged_dir, make_staging_dir, writes
+from mocapkit.pipelines.lowlevel_report import Episode, write_motion
 from mocapkit.pipelines.representation import check_prior_of_vae, open_dataset, recorded_input
 from mocapkit.planning.episodes import EpisodeResult, run_episode
 from mocapkit.planning.planner import LatentPlanner, Plan, PlannerConfig, max_root_speed
 from mocapkit.plots.motion import _new_figure, _save
 from mocapkit.runs import load_run, read_run_config
-from mocapkit.shards.writer import DatasetWriter
 
 SUCCESS_WITHIN = (500, 1000)  # control steps
 
@@ -187,17 +186,10 @@ def _circle(goal: np.ndarray):
 
 def _write_motion(results: list[EpisodeResult], out: Path) -> None:
     """OUT/motion, replaced whole: every episode's executed qpos."""
-    model, _ = v2020.shared_model()
     staging = make_staging_dir(out)
-    with DatasetWriter(staging, "motion", motion_arrays.MOTION_ARRAYS,
-                       config={"plan": True}) as writer:
-        for index, result in enumerate(results):
-            if len(result.qpos) < 2:
-                continue
-            arrays = motion_arrays.motion_arrays(result.qpos, v2020.CONTROL_TIMESTEP, model)
-            writer.add(Clip(clip_id=f"plan_{index:03d}", dt=v2020.CONTROL_TIMESTEP,
-                            arrays=arrays, source={"planned": True}, report={}, license="",
-                            citation=""))
+    write_motion([Episode(f"plan_{index:03d}", result.qpos, v2020.CONTROL_TIMESTEP)
+                  for index, result in enumerate(results)], staging, {"planned": True},
+                 {"plan": True})
     if out.exists():
         shutil.rmtree(out)
     install_staged_dir(staging, out)
