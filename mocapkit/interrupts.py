@@ -11,7 +11,8 @@ by the signal through a wakeup fd even while the main thread runs C code, ends t
 `GRACE_SECONDS`. Both ways out (that forced exit and `exit_process`) run the exit hooks first
 (`add_exit_hook`: `outputs` deletes this process's staging folders and releases its locks).
 `exit_process` keeps late signals from killing the process in the interpreter's teardown.
-Forked children (worker pools) leave signals to their parent.
+A forked child leaves signals to its parent (mocapkit's own workers are spawned, not forked:
+`mocapkit.workers`).
 """
 
 from __future__ import annotations

@@ -39,6 +39,7 @@ from typing import Callable, Iterator, TypeVar
 from mocapkit.errors import UsageError
 from mocapkit.fileio import create_temporary
 from mocapkit.interrupts import add_exit_hook, finishing
+from mocapkit.workers import hand_over
 
 F = TypeVar("F", bound=Callable)
 
@@ -47,7 +48,9 @@ OWNER_FILE = ".mocapkit-owner.json"
 WAIT_POLL_SECONDS = 0.2
 
 wait_for_locks = False
-"""Default of `output_lock`'s ``wait`` (the CLI's ``--wait`` sets it for the process)."""
+"""Default of `output_lock`'s ``wait`` (the CLI's ``--wait`` sets it for the process; workers
+get it from their parent)."""
+hand_over(__name__, "wait_for_locks")
 
 
 class OutputLocked(UsageError):

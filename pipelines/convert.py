@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import multiprocessing
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from mocapkit import __version__
+from mocapkit import workers as workers_lib
 from mocapkit.checks import above, at_least, check_fields
 from mocapkit.clip import Clip
 from mocapkit.errors import InputError, MocapkitError, UsageError
@@ -452,15 +452,16 @@ def _map(todo: list[tuple[SourceFile, str]], config: ConvertConfig) -> Iterator:
 
 
 def _pool_map(workers: int, tasks: list) -> Iterator:
-    """``_convert_task`` over ``tasks`` in worker processes, in order; the workers are killed
-    at once when the consumer stops (an interrupt, an error), not waited for."""
-    pool = multiprocessing.get_context("fork").Pool(workers)
+    """``_convert_task`` over ``tasks`` in worker processes (`mocapkit.workers.pool`), in
+    order; the workers are killed at once when the consumer stops (an interrupt, an error),
+    not waited for."""
+    processes = workers_lib.pool(workers)
     try:
-        yield from pool.imap(_convert_task, tasks, chunksize=1)
-        pool.close()
+        yield from processes.imap(_convert_task, tasks, chunksize=1)
+        processes.close()
     finally:
-        pool.terminate()
-        pool.join()
+        processes.terminate()
+        processes.join()
 
 
 def _subset_filter(config: ConvertConfig) -> Callable[[str], bool]:

@@ -15,17 +15,11 @@ inputs is refused. `train_highlevel_runs` trains several such runs, one after an
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing
-import multiprocessing.connection
-import os
-import signal
-import sys
-import time
 from pathlib import Path
 from typing import Any, Sequence
 
 from mocapkit import provenance
-from mocapkit.errors import MocapkitError, ProvenanceError, UsageError
+from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.fileio import is_occupied, write_json_atomic
 from mocapkit.highlevel.config import HighLevelTrainConfig, resolve_highlevel_config
 from mocapkit.highlevel.evaluation import evaluate
@@ -42,6 +36,7 @@ from mocapkit.plots.motion import plot_filmstrip, plot_task_paths
 from mocapkit.runs import load_run
 from mocapkit.train.distributed import DistContext, resolve_device
 from mocapkit.train.trainer import train
+from mocapkit.workers import Worker, stop, wait_any
 
 
 @writes("out")
@@ -100,102 +95,31 @@ HighLevelJob = tuple[HighLevelTrainConfig, Path, "Path | None", Path, bool]
 
 def train_highlevel_runs(jobs: Sequence[HighLevelJob], workers: int = 1) -> None:
     """`train_highlevel_stage` for each of ``jobs``: in this process one after another, or,
-    with ``workers`` > 1, each in a spawned process of its own, that many at once (progress
-    as lines; a run's numbers do not depend on ``workers``). The first failure is raised here
-    after the other runs are stopped; stopped runs (and all of them on an interrupt) end as an
-    interrupted command does, so a re-run continues them from their latest checkpoint.
-    Workers are sent SIGTERM when this process dies, however it dies (Linux)."""
+    with ``workers`` > 1, each in a spawned process of its own (`mocapkit.workers`, handling
+    signals as a command does), that many at once (progress as lines; a run's numbers do not
+    depend on ``workers``). The first failure is raised here after the other runs are stopped;
+    stopped runs (and all of them on an interrupt) end as an interrupted command does, so a
+    re-run continues them from their latest checkpoint."""
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
             train_highlevel_stage(*job)
         return
     raise_if_pending()  # and from here a signal interrupts the waiting at once
-    context = multiprocessing.get_context("spawn")
-    waiting, running = list(jobs), {}  # running: process -> the end of its result pipe
+    waiting, running = list(jobs), []
     try:
         while waiting or running:
             while waiting and len(running) < workers:
-                receive, send = context.Pipe(duplex=False)
-                process = context.Process(target=_worker, args=(waiting.pop(0), os.getpid(),
-                                                                send, process_settings()),
-                                          daemon=True)
-                process.start()
-                send.close()
-                running[process] = receive
-            multiprocessing.connection.wait([process.sentinel for process in running])
-            for process in [process for process in running if not process.is_alive()]:
-                error = _received(running.pop(process))
-                if error is None and process.exitcode != 0:
-                    error = MocapkitError(f"a train_highlevel worker ended with exit code "
-                                          f"{process.exitcode}")
+                job = waiting.pop(0)
+                running.append(Worker(train_highlevel_stage, job, signals="command",
+                                      name=f"the train_highlevel worker for {job[3]}"))
+            wait_any(running)
+            for worker in [worker for worker in running if not worker.is_alive()]:
+                running.remove(worker)
+                error = worker.error()
                 if error is not None:
                     raise error
     finally:  # stop the others: SIGTERM, then SIGKILL for any still running after 1 s
-        for process in running:
-            process.terminate()
-        deadline = time.monotonic() + WORKER_STOP_S
-        for process in running:
-            process.join(max(0.0, deadline - time.monotonic()))
-            if process.is_alive():
-                process.kill()
-                process.join()
-
-
-def _received(receive) -> BaseException | None:
-    """The error a worker sent, if any."""
-    try:
-        return receive.recv() if receive.poll() else None
-    except EOFError:  # it sent nothing
-        return None
-    except Exception as error:  # it did not unpickle
-        return MocapkitError(f"a train_highlevel worker failed: {error}")
-
-
-def process_settings() -> dict[str, bool]:
-    """The command's process-wide settings (`--wait`, `--no-verify`), which a spawned worker
-    does not inherit: `train_highlevel_runs` hands them to each (`apply_process_settings`)."""
-    from mocapkit import outputs
-    from mocapkit.shards import dataset
-
-    return {"wait_for_locks": outputs.wait_for_locks, "verify_shards": dataset.verify_shards}
-
-
-def apply_process_settings(settings: dict[str, bool]) -> None:
-    from mocapkit import outputs
-    from mocapkit.shards import dataset
-
-    outputs.wait_for_locks = settings["wait_for_locks"]
-    dataset.verify_shards = settings["verify_shards"]
-
-
-def _worker(job: HighLevelJob, parent_pid: int, send, settings: dict[str, bool]) -> None:
-    """A worker process of `train_highlevel_runs`: one run, with the parent's ``settings``
-    (`process_settings`), handling SIGINT / SIGTERM as a command does, progress as lines (bars
-    from several processes would garble a terminal); its error, if any, goes back through
-    ``send``."""
-    from mocapkit import interrupts, progress
-
-    apply_process_settings(settings)
-
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        pr_set_pdeathsig = 1
-        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
-        if os.getppid() != parent_pid:  # the parent died before that took effect
-            return
-    interrupts.install()
-    progress.bars_allowed = False
-    try:
-        train_highlevel_stage(*job)
-    except interrupts.Interrupted as stop:
-        sys.exit(stop.exit_code)
-    except BaseException as error:  # sent back whole where it pickles, else as its message
-        try:
-            send.send(error)
-        except Exception:
-            send.send(MocapkitError(f"{type(error).__name__}: {error}"))
-        sys.exit(1)
+        stop([worker.process for worker in running], WORKER_STOP_S)
 
 
 ROLLOUT_JSON = "eval.json"

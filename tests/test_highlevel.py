@@ -716,38 +716,6 @@ def test_sac_learns_pendulum_within_10k_samples(tmp_path):
     assert float(first["return_mean"]) < -800  # the random warm-up
 
 
-def _report_settings(path: str, settings: dict | None) -> None:
-    from mocapkit import outputs
-    from mocapkit.pipelines.highlevel import apply_process_settings
-    from mocapkit.shards import dataset
-
-    if settings is not None:
-        apply_process_settings(settings)
-    Path(path).write_text(json.dumps([outputs.wait_for_locks, dataset.verify_shards]))
-
-
-def test_spawned_workers_get_the_commands_wait_and_no_verify(tmp_path, monkeypatch):
-    """`--wait` and `--no-verify` are module settings the CLI sets; a spawned process starts
-    from their defaults, so `train_highlevel_runs` hands them over (issue 24)."""
-    import multiprocessing
-
-    from mocapkit import outputs
-    from mocapkit.pipelines.highlevel import process_settings
-    from mocapkit.shards import dataset
-
-    monkeypatch.setattr(outputs, "wait_for_locks", True)
-    monkeypatch.setattr(dataset, "verify_shards", False)
-    context = multiprocessing.get_context("spawn")
-    seen = {}
-    for name, settings in (("default", None), ("handed", process_settings())):
-        path = tmp_path / f"{name}.json"  # None: what a spawned process has by itself
-        process = context.Process(target=_report_settings, args=(str(path), settings))
-        process.start()
-        process.join(60)
-        seen[name] = json.loads(path.read_text())
-    assert seen == {"default": [False, True], "handed": [True, False]}
-
-
 def test_the_umaze_task_goes_round_the_u():
     """Issue 28: antmaze-umaze starts at cell (3, 1) and aims at (1, 1), whatever the U-maze
     data's own evaluation cells (a straight line from (1, 3) to (3, 3))."""

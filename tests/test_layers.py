@@ -11,7 +11,7 @@ REPO = Path(__file__).resolve().parents[1]
 LAYERS: list[tuple[str, ...]] = [
     ("mocapkit", "mocapkit.errors", "mocapkit.checks", "mocapkit.fileio", "mocapkit.clip",
      "mocapkit.provenance", "mocapkit.normalization", "mocapkit.outputs", "mocapkit.interrupts",
-     "mocapkit.threads", "mocapkit.progress"),
+     "mocapkit.threads", "mocapkit.progress", "mocapkit.workers"),
     ("mocapkit.kinematics",),
     ("mocapkit.sources",),
     ("mocapkit.retarget",),

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import signal
 import struct
 import time
 from typing import Any
@@ -27,7 +26,10 @@ from typing import Any
 import numpy as np
 
 from mocapkit.errors import MocapkitError
+from mocapkit.workers import Worker, stop
 
+CLOSE_S = 5.0
+"""Seconds closed workers have to end by themselves."""
 OBSERVATION_SIZE, GOAL_SIZE, ACTION_SIZE = 27, 2, 8
 _FIELDS = (("observation", OBSERVATION_SIZE), ("achieved_goal", GOAL_SIZE),
            ("desired_goal", GOAL_SIZE), ("reward", 1), ("terminated", 1), ("truncated", 1),
@@ -75,8 +77,9 @@ def _make(env_kwargs: dict[str, Any]):
 
 def _worker(conn, env_kwargs: dict[str, Any], actions_buffer, results_buffer, row: int,
             count: int, spin_s: float) -> None:
-    """One environment: wait for a command, run it, write the results, answer."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and closes us
+    """One environment: wait for a command, run it, write the results, answer (a
+    `mocapkit.workers.Worker` of the ``"parent"`` kind: the parent handles Ctrl-C and closes
+    it)."""
     try:
         env = _make(env_kwargs)
         actions = np.frombuffer(actions_buffer, np.float32).reshape(count, ACTION_SIZE)
@@ -149,14 +152,12 @@ class AntMazePool:
         try:
             for row in range(1, count):
                 parent, child = context.Pipe()
-                process = context.Process(
-                    target=_worker, daemon=True, name=f"antmaze-env-{row}",
-                    args=(child, env_kwargs, self._actions_buffer, self._results_buffer, row,
-                          count, self.spin_s))
-                process.start()
+                worker = Worker(_worker, (child, env_kwargs, self._actions_buffer,
+                                          self._results_buffer, row, count, self.spin_s),
+                                name=f"antmaze-env-{row}")
                 child.close()
                 self._conns.append(parent)
-                self._processes.append(process)
+                self._processes.append(worker.process)
             self.env = _make(env_kwargs)
             for conn in self._conns:
                 self._answer(conn, blocking=True)
@@ -254,17 +255,13 @@ class AntMazePool:
             raise EnvPoolError(f"an AntMaze worker failed: {reply[1:].decode()}")
 
     def close(self) -> None:
-        """Stop the workers (a worker that does not stop within 5 s is terminated)."""
+        """Stop the workers (a worker that does not stop within 5 s is killed)."""
         for conn in self._conns:
             try:
                 conn.send_bytes(_CLOSE)
             except (OSError, ValueError):
                 pass
-        for process in self._processes:
-            process.join(timeout=5)
-            if process.is_alive():
-                process.terminate()
-                process.join(timeout=5)
+        stop(self._processes, CLOSE_S, terminate_first=False)
         for conn in self._conns:
             conn.close()
         self._conns, self._processes = [], []

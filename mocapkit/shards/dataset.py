@@ -23,9 +23,12 @@ from mocapkit.outputs import check_not_being_written
 from mocapkit.shards import hdf5_shard
 from mocapkit.shards.manifest import MANIFEST_NAME, ClipEntry, Manifest, ShardEntry
 from mocapkit.shards.stats import FeatureStats
+from mocapkit.workers import hand_over
 
 verify_shards = True
-"""Default of `Dataset`'s ``verify`` (the CLI's ``--no-verify`` clears it for a command)."""
+"""Default of `Dataset`'s ``verify`` (the CLI's ``--no-verify`` clears it for a command;
+workers get it from their parent)."""
+hand_over(__name__, "verify_shards")
 
 
 class Dataset:
