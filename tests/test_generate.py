@@ -446,6 +446,16 @@ def test_the_shipped_policy_is_the_default_and_recorded_by_its_sha256(minari_roo
     assert np.linalg.norm(np.diff(xy, axis=0), axis=-1).sum() > 2.0
 
 
+def test_a_relative_minari_datasets_path_works(minari_root, monkeypatch):
+    """`MINARI_DATASETS_PATH=runs/minari`: Minari's storage, given the relative staging path,
+    looked for its file at the path twice over (FileNotFoundError after the first episode)."""
+    monkeypatch.chdir(minari_root.parent)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", minari_root.name)
+    result = generate(_config("test/relative-v1", envs=1, samples=T + 5))
+    assert result.samples == T + 5
+    assert (minari_root / "test" / "relative-v1" / "data" / "main_data.hdf5").is_file()
+
+
 def test_split_on_success_procedure(minari_root):
     config = _config("test/split-v0", envs=1, samples=50, split_on_success=True,
                      timeout_steps=9)

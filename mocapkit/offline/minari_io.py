@@ -50,9 +50,10 @@ Progress = Callable[[int, int], None]
 
 
 def minari_root() -> Path:
-    """``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets`` (Minari's own rule)."""
+    """``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets`` (Minari's own rule), made
+    absolute: Minari's storage doubles a relative path when it sizes a dataset it writes."""
     root = os.environ.get("MINARI_DATASETS_PATH")
-    return Path(root) if root else Path.home() / ".minari" / "datasets"
+    return (Path(root) if root else Path.home() / ".minari" / "datasets").absolute()
 
 
 def check_dataset_id(dataset_id: str) -> None:
