@@ -1,7 +1,9 @@
 """Speed of the humanoid transfer tasks (`envs.transfer_tasks`), 16 humanoids, one thread, per
 task (humanoid control steps per second):
 
-- ``env_sps``: the task stepped with random actions (its observations included);
+- ``env_sps``: the task stepped with the actions the low level gives for random latents (its
+  observations included; the cost of a physics step depends on what the humanoid does, so every
+  figure uses those actions);
 - ``inference_sps``: the low level alone, acting on the task's observations (``--lowlevel RUN``,
   else an untrained network of the ``cpu`` preset's shape: the cost does not depend on the
   weights);
@@ -44,9 +46,14 @@ def task_figures(name: str, policy: LowLevelPolicy, envs: int, steps: int, repea
                  ) -> dict[str, float]:
     env = make_transfer_task(name, envs, seed=0)
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1.0, 1.0, size=(steps, envs, env.action_size))
     latents = rng.uniform(-1.0, 1.0, size=(steps, envs, policy.latent_size)).astype(np.float32)
     count = steps * envs
+    control = LatentControl(env, policy)
+    actions = np.zeros((steps, envs, env.action_size))  # what the low level does with them
+    control.reset()
+    for t in range(steps):
+        actions[t] = policy.act(env.lowlevel_observations(np.zeros((envs, 2))), latents[t])
+        env.step(actions[t])
 
     def stepped() -> None:
         env.reset()
@@ -57,8 +64,6 @@ def task_figures(name: str, policy: LowLevelPolicy, envs: int, steps: int, repea
         observations = env.lowlevel_observations(np.zeros((envs, 2)))
         for t in range(steps):
             policy.act(observations, latents[t])
-
-    control = LatentControl(env, policy)
 
     def both() -> None:
         control.reset()
