@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from mocapkit.clip import Clip
-from mocapkit.envs.references import REFERENCE_FEATURES
+from mocapkit.envs.references import REFERENCE_ARRAYS
 from mocapkit.envs.tracking import TrackingEnv
 from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel, lowlevel_preset
 from mocapkit.shards.dataset import Dataset
@@ -47,7 +47,7 @@ def load_clips(data: str | None, num_clips: int) -> list[Clip]:
         return [synthetic_clip(f"SYNTH_{i:03d}", 100 + 40 * (i % 5), seed=i)
                 for i in range(num_clips)]
     dataset = Dataset.open(data)
-    return list(dataset.iter_clips(REFERENCE_FEATURES, clip_ids=dataset.clip_ids[:num_clips],
+    return list(dataset.iter_clips(REFERENCE_ARRAYS, clip_ids=dataset.clip_ids[:num_clips],
                                    full_precision=True))
 
 

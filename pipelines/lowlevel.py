@@ -17,7 +17,7 @@ import numpy as np
 
 from mocapkit import provenance
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
-from mocapkit.envs.references import REFERENCE_FEATURES
+from mocapkit.envs.references import REFERENCE_ARRAYS
 from mocapkit.errors import UsageError
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
@@ -48,7 +48,7 @@ def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, ou
         raise UsageError("--latents is required for the vmpo-latent policy")
     dataset = open_dataset(data_path, "motion", "--data")
     record = {provenance.DATA_MANIFEST: dataset.manifest_sha256}
-    clips = list(dataset.iter_clips(REFERENCE_FEATURES, full_precision=True))
+    clips = list(dataset.iter_clips(REFERENCE_ARRAYS, full_precision=True))
     clip_latents = None
     if latents_path is not None:
         latent_set = open_dataset(latents_path, "latent", "--latents")
@@ -112,7 +112,7 @@ def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
     dataset = open_dataset(data, "motion", "--data")
     latent_set = open_dataset(latents_path, "latent", "--latents")
     check_encodes(latent_set, dataset)
-    clips = list(dataset.iter_clips(REFERENCE_FEATURES, full_precision=True))
+    clips = list(dataset.iter_clips(REFERENCE_ARRAYS, full_precision=True))
     clip_latents = clip_latents_of(latent_set, clips)
     prior_run = None if prior is None else load_run(prior, expect="prior", flag="--prior ")
     staging = make_staging_dir(out)

@@ -153,7 +153,7 @@ class HumanoidTaskEnv:
         ``xy_offset`` (N, 2), the planned root XY minus the humanoid's, (forward, left) m in
         its heading frame (0 when nothing is planned: the paper's C.3)."""
         state = self.physics.state
-        walker = obs_lib.walker_features(state, self.physics.index)
+        walker = obs_lib.walker_motion_arrays(state, self.physics.index)
         out = obs_lib.proprioception(state, walker, self.physics.index, self.physics.sensors)
         root_xy = state.xpos[:, self.physics.index.root_body, :2]
         out["body_height"] = out["body_height"] - self.terrain_height(root_xy)[:, None]

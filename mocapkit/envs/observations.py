@@ -57,8 +57,9 @@ def quat_diff(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.moveaxis(product, 0, -1)
 
 
-def walker_features(state: PhysicsState, index: ModelIndex) -> dict[str, np.ndarray]:
-    """dm_control's `get_features` of the humanoids, float64 (N, dim): position,
+def walker_motion_arrays(state: PhysicsState, index: ModelIndex) -> dict[str, np.ndarray]:
+    """The humanoids' state as the clip arrays of the same names (`motion_arrays`; dm_control's
+    walker `get_features`), float64 (N, dim): position,
     quaternion, joints, joints_velocity, center_of_mass, appendages (15, root frame),
     body_positions (93), body_quaternions (124)."""
     num_envs = state.num_envs

@@ -16,7 +16,7 @@ import numpy as np
 from mocapkit.clip import Clip
 from mocapkit.errors import UsageError
 
-REFERENCE_FEATURES: tuple[str, ...] = (
+REFERENCE_ARRAYS: tuple[str, ...] = (
     "position", "quaternion", "joints", "center_of_mass", "appendages", "body_positions",
     "body_quaternions", "velocity", "angular_velocity", "joints_velocity",
 )
@@ -24,13 +24,14 @@ REFERENCE_FEATURES: tuple[str, ...] = (
 
 
 def _num_frames(clip: Clip) -> int:
-    """Frames of a clip whose `REFERENCE_FEATURES` all exist with one frame count."""
-    missing = [name for name in REFERENCE_FEATURES if name not in clip.arrays]
+    """Frames of a clip whose `REFERENCE_ARRAYS` all exist with one frame count."""
+    missing = [name for name in REFERENCE_ARRAYS if name not in clip.arrays]
     if missing:
-        raise UsageError(f"clip {clip.clip_id} lacks reference features {missing}")
-    counts = {len(clip.arrays[name]) for name in REFERENCE_FEATURES}
+        raise UsageError(f"clip {clip.clip_id} lacks reference arrays {missing}")
+    counts = {len(clip.arrays[name]) for name in REFERENCE_ARRAYS}
     if len(counts) != 1:
-        raise UsageError(f"clip {clip.clip_id} has features of different lengths {sorted(counts)}")
+        raise UsageError(f"clip {clip.clip_id} has reference arrays of different lengths "
+                         f"{sorted(counts)}")
     return counts.pop()
 
 
@@ -58,7 +59,7 @@ class ReferenceClips:
         self.last_step = frames - lookahead - 1
         self.tables = {name: np.concatenate([np.asarray(clip.arrays[name]).reshape(n, -1)
                                              for clip, n in zip(clips, frames)])
-                       for name in REFERENCE_FEATURES}
+                       for name in REFERENCE_ARRAYS}
         self.latents = None if latents is None else self._stack_latents(latents, frames)
 
         weights = np.ones(len(clips)) if weights is None else np.asarray(weights, dtype=float)

@@ -118,7 +118,7 @@ class TrackingEnv:
     """N V2020 humanoids tracking reference clips; see the module docstring for the task.
 
     Args:
-      clips: motion clips with the dm_control features (`references.REFERENCE_FEATURES`),
+      clips: motion clips with the dm_control arrays (`references.REFERENCE_ARRAYS`),
         (T, dim) float32 or float64, all with one dt.
       num_envs: number of humanoids N.
       config: task settings.
@@ -272,7 +272,7 @@ class TrackingEnv:
         self.time_step += 1
         self.episode_step += 1
         refs, state = self.references, self.physics.state
-        walker = obs_lib.walker_features(state, self.physics.index)
+        walker = obs_lib.walker_motion_arrays(state, self.physics.index)
         rows = refs.rows(self.clip_index, self.time_step)
         reference = {name: refs.get(name, rows) for name in
                      ("joints", "body_positions", "appendages", "body_quaternions",
@@ -340,12 +340,12 @@ class TrackingEnv:
     def _observe(self, state: PhysicsState, walker: dict[str, np.ndarray] | None = None,
                  rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Observations of humanoids ``rows`` (default all), whose simulation state is
-        ``state`` (and dm_control features ``walker``, computed when not given)."""
+        ``state`` (and its `walker_motion_arrays` ``walker``, computed when not given)."""
         refs, index = self.references, self.physics.index
         rows = np.arange(self.num_envs) if rows is None else rows
         clip_index, time_step = self.clip_index[rows], self.time_step[rows]
         if walker is None:
-            walker = obs_lib.walker_features(state, index)
+            walker = obs_lib.walker_motion_arrays(state, index)
         out = obs_lib.proprioception(state, walker, index, self.physics.sensors)
         future_rows = refs.rows(clip_index[:, None], time_step[:, None] + self._ref_steps)
         out.update(obs_lib.reference_observations(self._reference_names, state, walker, index,

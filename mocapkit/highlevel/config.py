@@ -99,7 +99,7 @@ class HighLevelTrainConfig(TrainConfig):
     prior: str | None = None
     env_id: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
-    observation_dim: int = 0  # O: features per step
+    observation_dim: int = 0  # O: high-level observation values per step
     history: int = 1  # H: steps stacked as the policy input
     latent_dim: int = 0  # Z
     sac: SACConfig = field(default_factory=SACConfig)

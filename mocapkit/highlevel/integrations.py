@@ -26,9 +26,9 @@ table of App. C.6), behind one interface the trainer calls.
   also see i and k (`Options.option_encoding`: one-hot i over k entries, and k / seq_len)
   (Whitney et al. 2020). A step i into an option is trained towards
   sum_{j < k-i} gamma^j r_{t+j} + gamma^(k-i) V(s_{t+k-i}), V(s) = min_j Q'_j(s, z', x_0) -
-  alpha log pi(z' | s) with x_0 the features of a new decision; an episode end inside the
-  option stops the sum there (terminated: no bootstrap; truncated: bootstrap from the final
-  observation).
+  alpha log pi(z' | s) with x_0 the high-level observation of a new decision; an episode end
+  inside the option stops the sum there (terminated: no bootstrap; truncated: bootstrap from the
+  final observation).
 
 Random numbers: numpy ``rng`` for the Bernoulli and Poisson draws, a torch ``generator`` for
 the prior's samples; both are the trainer's (reseeded at every checkpoint).

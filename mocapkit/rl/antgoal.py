@@ -74,7 +74,7 @@ NOISY_EVAL_STD = 0.2
 
 # -- what the networks see ----------------------------------------------------------------------
 def goal_inputs(observation: Tensor, goal_vector: Tensor) -> Tensor:
-    """(..., 35) heading-frame features (module docstring) from AntMaze observations
+    """(..., 35) heading-frame goal inputs (module docstring) from AntMaze observations
     (..., 27) and goal vectors (..., 2) (world frame, m); in their dtype."""
     z = observation[..., 0:1]
     w, x, y, q = observation[..., 1], observation[..., 2], observation[..., 3], observation[..., 4]
@@ -131,8 +131,8 @@ class GoalActor(nn.Module):
         self.policy = learner.policy
 
     def forward(self, observation: Tensor, goal_vector: Tensor) -> tuple[Tensor, Tensor]:
-        features = goal_inputs(observation.to(torch.float64), goal_vector.to(torch.float64))
-        return self.policy(self.normalizer(features))
+        inputs = goal_inputs(observation.to(torch.float64), goal_vector.to(torch.float64))
+        return self.policy(self.normalizer(inputs))
 
 
 # -- configuration ----------------------------------------------------------------------------
@@ -189,7 +189,7 @@ def build_learner(config: AntGoalTrainConfig) -> PPOLearner:
 class GoalRolloutCollector(EnvStateCheckpoint, UnrollCollector):
     """Serves `PPOLearner` minibatches (`IterationMinibatches.sample`): at the first loop step
     of every iteration it steps the ants ``unroll`` times with the current policy
-    (`UnrollCollector`), then updates the input normaliser with the goal features seen; the
+    (`UnrollCollector`), then updates the input normaliser with the goal inputs seen; the
     iteration's minibatches follow in an order from (seed, iteration, epoch, rank)."""
 
     shuffle_stream = SHUFFLE_STREAM

@@ -42,7 +42,7 @@ def shipped_policy_path() -> Path:
 
 
 class NumpyGoalActor:
-    """A `GoalActor`'s forward pass in numpy (features float64, MLP float32 as in torch):
+    """A `GoalActor`'s forward pass in numpy (goal inputs float64, MLP float32 as in torch):
     ``(observation (N, 27), goal_vector (N, 2)) -> (mean (N, 8) float32, std (8,))``. Equal to
     the torch module's to float32 rounding, and ~10x faster for one ant at a time."""
 
@@ -60,8 +60,8 @@ class NumpyGoalActor:
 
     def __call__(self, observation: np.ndarray, goal_vector: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-        features = goal_inputs_numpy(observation, goal_vector)
-        h = np.clip((features - self.mean) * self.scale, -self.clip, self.clip).astype(
+        inputs = goal_inputs_numpy(observation, goal_vector)
+        h = np.clip((inputs - self.mean) * self.scale, -self.clip, self.clip).astype(
             np.float32)
         for index, (weight, bias) in enumerate(self.layers):
             h = h @ weight + bias

@@ -223,10 +223,10 @@ def build_learner(config: LowLevelTrainConfig
 
 @dataclass
 class LowLevelData:
-    """What `fit_lowlevel` learns from: reference ``clips`` (dm_control features, one dt), their
-    per-clip ``latents`` (T_c, latent_dim) (None: the comic policy, which does not read them),
-    and the ``provenance`` to record; ``val_clips`` / ``val_latents``: held-out clips, only
-    evaluated."""
+    """What `fit_lowlevel` learns from: reference ``clips`` (`references.REFERENCE_ARRAYS`, one
+    dt), their per-clip ``latents`` (T_c, latent_dim) (None: the comic policy, which does not
+    read them), and the ``provenance`` to record; ``val_clips`` / ``val_latents``: held-out
+    clips, only evaluated."""
 
     clips: Sequence[Clip]
     latents: Sequence[np.ndarray] | None = None
