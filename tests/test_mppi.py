@@ -1,0 +1,69 @@
+"""The planning teacher (`mocapkit.rl.mppi`): its costs, its seeds, and that it balances."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
+from mocapkit.rl.mppi import MPPIConfig, MPPITracker
+from mocapkit.sources.synthetic import standing_clip
+
+
+def _standing(frames: int = 200, num_envs: int = 1, seed: int = 0) -> TrackingEnv:
+    env = TrackingEnv([standing_clip(frames)], num_envs,
+                      TrackingEnvConfig(latent_dim=4, init_at_clip_start=True), seed=seed)
+    env.reset()
+    return env
+
+
+def test_a_plan_that_falls_costs_more_than_one_that_holds_the_pose():
+    """Zero controls (every target at mid-range) fall within 0.3 s; aiming at the reference
+    pose holds it for about a second: over 0.6 s the first must cost more, failed frames
+    included."""
+    env = _standing()
+    config = MPPIConfig(candidates=2, horizon=20)
+    tracker = MPPITracker(env, config)
+    mujoco.mj_getState(tracker.model, env.physics.datas[0], tracker._state, tracker._kind)
+    holding = tracker.following(0, 0, config.horizon)
+    falling = np.zeros_like(holding)
+    costs = tracker.plan_costs(np.stack([holding, falling]), tracker._reference(0, 0))
+    assert costs[1] > costs[0] + config.fail_penalty  # at least one failed frame more
+    assert costs[0] < 0.1 * config.horizon  # holding the pose tracks it within 0.1 a frame
+
+
+def test_same_seed_same_controls():
+    first, second, other = (MPPITracker(_standing(), MPPIConfig(candidates=4, horizon=5),
+                                        seed=seed) for seed in (3, 3, 4))
+    one, two, three = first.act(), second.act(), other.act()
+    assert one.shape == (1, 56) and np.array_equal(one, two)
+    assert not np.array_equal(one, three)
+
+
+def test_act_plans_for_every_humanoid_and_restart_resets_the_plan():
+    env = _standing(num_envs=2)
+    tracker = MPPITracker(env, MPPIConfig(candidates=3, horizon=4))
+    controls = tracker.act()
+    assert controls.shape == (2, 56) and np.all(np.abs(controls) <= 1.0)
+    env.step(controls)
+    tracker.restart(np.array([1]))
+    assert np.allclose(tracker.plans[1], tracker.following(1, int(env.time_step[1]), 4))
+
+
+@pytest.mark.slow
+def test_the_teacher_keeps_the_balanced_stand_up_where_holding_the_pose_falls():
+    """Holding the standing pose terminates after about 52 control steps; 32 x 15-step plans
+    keep the humanoid within the termination threshold for 100 (3 s)."""
+    env = _standing(frames=300)
+    tracker = MPPITracker(env, MPPIConfig(candidates=32, horizon=15))
+    holding = _standing(frames=300)
+    fell_at = None
+    for step in range(100):
+        _, _, terminated, _, _ = env.step(tracker.act())
+        assert not terminated[0], f"terminated at step {step + 1}"
+        if fell_at is None:
+            pose = tracker.following(0, int(holding.time_step[0]), 1)
+            _, _, fell, _, _ = holding.step(pose)
+            fell_at = step + 1 if fell[0] else None
+    assert fell_at is not None and fell_at < 80
