@@ -46,8 +46,8 @@ import numpy as np
 import torch
 
 from mocapkit.clip import Clip
-from mocapkit.envs.physics import joint_targets_to_controls
 from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
+from mocapkit.rl.tracking_ppo import ReferenceFollowing
 from mocapkit.sources import synthetic
 
 FRAMES, LATENT_DIM = 667, 32  # 20 s at 0.03 s; the humanoid VAE's latent size
@@ -57,19 +57,13 @@ def standing_clip(pose: str = "balanced") -> Clip:
     return synthetic.standing_clip(FRAMES, pose)
 
 
-def reference_controls(env: TrackingEnv) -> np.ndarray:
-    refs = env.references
-    rows = refs.rows(env.clip_index, np.minimum(env.time_step + 1, refs.last_step[env.clip_index]))
-    return joint_targets_to_controls(refs.get("joints", rows), env.physics.index).clip(-1, 1)
-
-
 def baseline(pose: str) -> None:
     for name in ("reference-following controls", "zero actions"):
         env = TrackingEnv([standing_clip(pose)], 64, TrackingEnvConfig(latent_dim=LATENT_DIM))
         env.reset()
         lengths = []
         for _ in range(400):
-            actions = reference_controls(env) if name.startswith("reference") else \
+            actions = ReferenceFollowing(env, 1).act() if name.startswith("reference") else \
                 np.zeros((64, 56))
             _, _, terminated, truncated, info = env.step(actions)
             lengths += list(info["episode_length"][terminated | truncated])
@@ -124,7 +118,7 @@ def train_sac(out: Path, samples: int, updates_per_step: int, pose: str, seed: i
     with open(out.with_suffix(".jsonl"), "w") as log:
         while count < samples:
             if count < warmup:
-                actions = (reference_controls(env)
+                actions = (ReferenceFollowing(env, 1).act()
                            + 0.1 * rng.standard_normal((envs, env.action_size))).clip(-1, 1)
             else:
                 with torch.no_grad():
@@ -180,7 +174,7 @@ def dagger(pose: str, humanoids: int, rollout_steps: int, rounds: tuple[float, .
     from mocapkit.rl.lowlevel import build_learner, lowlevel_preset
     from mocapkit.rl.mppi import MPPIConfig, MPPITracker
     from mocapkit.rl.rollout import observation_vector
-    from mocapkit.rl.tracking_ppo import ReferenceFollowing, pretrain_policy
+    from mocapkit.rl.tracking_ppo import pretrain_policy
 
     config = lowlevel_preset("cpu", latent_dim=LATENT_DIM)
     clips, latents = [standing_clip(pose)], [np.zeros((FRAMES, LATENT_DIM), np.float32)]
