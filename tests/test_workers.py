@@ -44,6 +44,19 @@ def _sleep(seconds: float) -> None:
     time.sleep(seconds)
 
 
+def _ready_then_sleep(path: str, seconds: float) -> None:
+    """Mark ``path`` once the worker runs its target (its set-up done), then sleep."""
+    Path(path).write_text("ready")
+    time.sleep(seconds)
+
+
+def _wait_until_ready(path: Path, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        assert time.monotonic() < deadline, "the worker never started its target"
+        time.sleep(0.05)
+
+
 def test_workers_get_the_commands_wait_and_no_verify(tmp_path, monkeypatch):
     """`--wait` and `--no-verify` are module settings the CLI sets; a spawned process starts
     from their defaults, so `Worker` and `pool` hand them over."""
@@ -85,9 +98,10 @@ def test_a_workers_error_comes_back_whole_or_as_its_message():
     assert fine.error() is None and fine.process.exitcode == 0
 
 
-def test_parent_workers_ignore_ctrl_c_and_stop_within_the_deadline():
-    worker = workers.Worker(_sleep, (60.0,), signals="parent")
-    time.sleep(3.0)  # started and past its set-up
+def test_parent_workers_ignore_ctrl_c_and_stop_within_the_deadline(tmp_path):
+    ready = tmp_path / "ready"
+    worker = workers.Worker(_ready_then_sleep, (str(ready), 60.0), signals="parent")
+    _wait_until_ready(ready)
     os.kill(worker.process.pid, signal.SIGINT)
     time.sleep(0.5)
     assert worker.is_alive()  # the parent handles Ctrl-C
@@ -97,9 +111,10 @@ def test_parent_workers_ignore_ctrl_c_and_stop_within_the_deadline():
     assert worker.process.exitcode == -signal.SIGTERM
 
 
-def test_command_workers_unwind_on_ctrl_c():
-    worker = workers.Worker(_sleep, (60.0,), signals="command")
-    time.sleep(3.0)
+def test_command_workers_unwind_on_ctrl_c(tmp_path):
+    ready = tmp_path / "ready"
+    worker = workers.Worker(_ready_then_sleep, (str(ready), 60.0), signals="command")
+    _wait_until_ready(ready)
     os.kill(worker.process.pid, signal.SIGINT)
     worker.process.join(10)
     assert worker.process.exitcode == 130  # as an interrupted command exits
@@ -110,10 +125,11 @@ PARENT = """
 import sys, time
 sys.path.insert(0, {tests!r})
 from mocapkit import workers
-from test_workers import _sleep
-worker = workers.Worker(_sleep, (120.0,))
-print(worker.process.pid, flush=True)
-time.sleep(120)
+from test_workers import _ready_then_sleep
+if __name__ == "__main__":  # a spawned child imports this file too
+    worker = workers.Worker(_ready_then_sleep, ({ready!r}, 120.0))
+    print(worker.process.pid, flush=True)
+    time.sleep(120)
 """
 
 
@@ -121,11 +137,13 @@ time.sleep(120)
 def test_a_worker_dies_with_its_parent(tmp_path):
     """However the parent dies (here SIGKILL, which it cannot handle), its workers follow."""
     script = tmp_path / "parent.py"
-    script.write_text(textwrap.dedent(PARENT.format(tests=str(REPO / "tests"))))
+    ready = tmp_path / "ready"
+    script.write_text(textwrap.dedent(PARENT.format(tests=str(REPO / "tests"),
+                                                    ready=str(ready))))
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     try:
         child = int(parent.stdout.readline())
-        time.sleep(3.0)  # past the worker's set-up
+        _wait_until_ready(ready)  # past the worker's set-up
         os.kill(child, 0)  # alive
         parent.kill()
         parent.wait(10)
