@@ -36,7 +36,7 @@ import numpy as np
 from mocapkit.clip import Clip
 from mocapkit.envs import observations as obs_lib
 from mocapkit.envs.assist import root_assist_wrench
-from mocapkit.envs.physics import HumanoidBatch, PhysicsState
+from mocapkit.envs.physics import HumanoidBatch, PhysicsState, joint_targets_to_controls
 from mocapkit.envs.references import ReferenceClips
 from mocapkit.envs.rewards import REWARD_TERMS, comic_reward_terms, tracking_error
 from mocapkit.errors import UsageError
@@ -220,6 +220,14 @@ class TrackingEnv:
         self.time_step[env_ids] = start_step
         self.episode_step[env_ids] = 0
         self._episode_return[env_ids] = 0.0
+
+    def reference_controls(self, clip_index: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """(K, 56) controls in [-1, 1] that aim every actuator at the reference pose of frames
+        ``frames`` (K,) of clips ``clip_index`` (K,), each held at its clip's last frame."""
+        refs = self.references
+        rows = refs.rows(clip_index, np.minimum(frames, refs.last_step[clip_index]))
+        return joint_targets_to_controls(refs.get("joints", rows),
+                                         self.physics.index).clip(-1.0, 1.0)
 
     # ----------------------------------------------------------------------------- state
     def get_state(self) -> dict:

@@ -11,8 +11,8 @@ and ``fail_penalty`` for every frame whose error is past ``fail_error`` (the ter
 threshold). The executed controls are the first step of the candidates' softmin-weighted mean
 (temperature: ``temperature`` x the gap between the median and the best cost).
 
-No learning: it keeps the V2020 humanoid up where learned policies fall within 2 s (a 10 s
-standing clip, 9 s of the DeepMimic walk: docs/lowlevel.md), at about 1 s of compute per
+No learning: it keeps the V2020 humanoid up where learned policies fall within 2 s (the whole
+10 s of a standing clip and of the DeepMimic walk: docs/lowlevel.md), at about 1 s of compute per
 control step with the defaults (64 x 30 steps: 11,520 physics steps). It labels states for a
 student policy (DAgger), not a controller to ship.
 """
@@ -25,7 +25,6 @@ import mujoco
 import numpy as np
 
 from mocapkit.checks import above, at_least, check_fields, one_of
-from mocapkit.envs.physics import joint_targets_to_controls
 from mocapkit.envs.rewards import tracking_error
 from mocapkit.envs.tracking import TrackingEnv
 
@@ -75,12 +74,8 @@ class MPPITracker:
     def following(self, env_id: int, start: int, count: int) -> np.ndarray:
         """(count, 56) controls aiming at the reference poses of frames start + 1 ... of
         humanoid ``env_id``'s clip (held at its last frame)."""
-        refs = self.env.references
-        clip = self.env.clip_index[env_id]
-        frames = np.minimum(start + 1 + np.arange(count), refs.last_step[clip])
-        rows = refs.rows(np.full(count, clip), frames)
-        return joint_targets_to_controls(refs.get("joints", rows),
-                                         self.env.physics.index).clip(-1.0, 1.0)
+        clips = np.full(count, self.env.clip_index[env_id])
+        return self.env.reference_controls(clips, start + 1 + np.arange(count))
 
     def restart(self, env_ids: np.ndarray) -> None:
         """Start the plans of humanoids ``env_ids`` afresh: the reference-following controls."""

@@ -31,7 +31,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mocapkit.envs.physics import joint_targets_to_controls
 from mocapkit.envs.tracking import TrackingEnv
 from mocapkit.kinematics import v2020
 from mocapkit.rl.env_state import EnvStateCheckpoint
@@ -223,11 +222,7 @@ class ReferenceFollowing:
         self.env, self.lead = env, lead
 
     def act(self) -> np.ndarray:
-        env, refs = self.env, self.env.references
-        rows = refs.rows(env.clip_index, np.minimum(env.time_step + self.lead,
-                                                    refs.last_step[env.clip_index]))
-        return joint_targets_to_controls(refs.get("joints", rows),
-                                         env.physics.index).clip(-1.0, 1.0)
+        return self.env.reference_controls(self.env.clip_index, self.env.time_step + self.lead)
 
     def restart(self, env_ids: np.ndarray) -> None:
         pass
