@@ -70,6 +70,34 @@ def train_lowlevel(
                                           "iterations over which a training-only root "
                                           "wrench toward the reference anneals from full to "
                                           "none (a balance curriculum; default 0: none)."),
+    dagger_rounds: int = typer.Option(None, "--dagger-rounds", min=0, help="PPO: rounds of "
+                                      "DAgger from --teacher before RL (RUN/dagger/, resumable; "
+                                      "default 0: none)."),
+    teacher: str = typer.Option(None, "--teacher", help="DAgger's teacher: mppi (the planning "
+                                "teacher, about 1-2 s a label) or references (the reference-"
+                                "following controls)."),
+    dagger_shares: str = typer.Option(None, "--dagger-shares", help="The teacher's share of the "
+                                      "acting in each DAgger round, comma-separated, the last "
+                                      "repeated (default 1,0.5,0.25,0)."),
+    dagger_humanoids: int = typer.Option(None, "--dagger-humanoids", min=1, help="Humanoids "
+                                         "labelled at once (default 8)."),
+    dagger_rollout_steps: int = typer.Option(None, "--dagger-rollout-steps", min=1,
+                                             help="Control steps per DAgger round and "
+                                                  "humanoid (default 25)."),
+    dagger_gradient_steps: int = typer.Option(None, "--dagger-gradient-steps", min=0,
+                                              help="Gradient steps per DAgger round, on every "
+                                                   "label so far (default 1000)."),
+    teacher_processes: int = typer.Option(None, "--teacher-processes", min=1, help="Processes "
+                                          "the planning teacher plans in (one per core; the "
+                                          "labels are the same; --resume may change it)."),
+    mppi_candidates: int = typer.Option(None, "--mppi-candidates", min=1, help="The planning "
+                                        "teacher's candidate plans per step (default 64)."),
+    mppi_horizon: int = typer.Option(None, "--mppi-horizon", min=1, help="Its plans' length in "
+                                     "control steps (default 30)."),
+    mppi_rollout_timestep: float = typer.Option(None, "--mppi-rollout-timestep", min=0.0,
+                                                help="Seconds per physics step in its plans "
+                                                     "(default: the env's 0.005; 0.01 halves "
+                                                     "the cost)."),
     epsilon_alpha_mu: float = typer.Option(None, "--kl-mean-bound", min=0.0, help="V-MPO: "
                                            "bound on the mean part of KL(pi_old || pi)."),
     epsilon_alpha_sigma: float = typer.Option(None, "--kl-std-bound", min=0.0, help="V-MPO: "
@@ -116,9 +144,26 @@ def train_lowlevel(
            "ppo.init_std" if ppo else "vmpo.init_std": init_std,
            "vmpo.target_update_period": target_update_period,
            "vmpo.epsilon_alpha_mu": epsilon_alpha_mu,
-           "vmpo.epsilon_alpha_sigma": epsilon_alpha_sigma})
+           "vmpo.epsilon_alpha_sigma": epsilon_alpha_sigma,
+           "teacher_processes": teacher_processes, "dagger.rounds": dagger_rounds,
+           "dagger.teacher": teacher,
+           "dagger.shares": _numbers(dagger_shares, "--dagger-shares"),
+           "dagger.humanoids": dagger_humanoids, "dagger.rollout_steps": dagger_rollout_steps,
+           "dagger.gradient_steps": dagger_gradient_steps,
+           "dagger.mppi.candidates": mppi_candidates, "dagger.mppi.horizon": mppi_horizon,
+           "dagger.mppi.rollout_timestep": mppi_rollout_timestep})
     run_trainer(lambda ctx: train_lowlevel_stage(data, latents, run, config, resume=resumed,
                                                  ctx=ctx), run, config.device)
+
+
+def _numbers(text: str | None, flag: str) -> tuple[float, ...] | None:
+    from mocapkit.errors import UsageError
+    if text is None:
+        return None
+    try:
+        return tuple(float(item) for item in text.split(","))
+    except ValueError:
+        raise UsageError(f"{flag} {text!r}: comma-separated numbers expected") from None
 
 
 @command(writes=True, reads=True)

@@ -54,6 +54,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=MPPIConfig.horizon)
     parser.add_argument("--sigma", type=float, default=MPPIConfig.sigma)
     parser.add_argument("--actuators", default=MPPIConfig.actuators, choices=("legs", "all"))
+    parser.add_argument("--rollout-timestep", type=float, default=None,
+                        help="s per physics step in the plans (default: the env's 0.005)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
@@ -61,7 +63,7 @@ def main() -> None:
                                                       full_precision=True))
     env = TrackingEnv([clip], 1, TrackingEnvConfig(latent_dim=32), seed=args.seed)
     config = MPPIConfig(candidates=args.candidates, horizon=args.horizon, sigma=args.sigma,
-                        actuators=args.actuators)
+                        actuators=args.actuators, rollout_timestep=args.rollout_timestep)
     tracker = MPPITracker(env, config, seed=args.seed)
     results = []
     for start in map(int, args.starts.split(",")):

@@ -23,7 +23,7 @@ Modes:
   ``--steps``).
 
 - ``--recipe dagger``: distils a teacher into the `cpu` preset's policy network (zero
-  latents) with `tracking_ppo.pretrain_policy` over ``--rounds`` (DAgger: the teacher's share
+  latents) with `dagger.pretrain_policy` over ``--rounds`` (DAgger: the teacher's share
   of the acting per round; ``--rollout-steps`` steps of ``--humanoids`` humanoids each), first
   from the reference-following labels (what `train lowlevel --preset cpu` starts from), then
   from the planning teacher; each student is then tested alone on 16 humanoids for 10 s.
@@ -47,7 +47,7 @@ import torch
 
 from mocapkit.clip import Clip
 from mocapkit.envs.tracking import TrackingEnv, TrackingEnvConfig
-from mocapkit.rl.tracking_ppo import ReferenceFollowing
+from mocapkit.rl.dagger import ReferenceFollowing
 from mocapkit.sources import synthetic
 
 FRAMES, LATENT_DIM = 667, 32  # 20 s at 0.03 s; the humanoid VAE's latent size
@@ -171,10 +171,10 @@ def mppi(pose: str, steps: int, candidates: int, horizon: int, sigma: float) -> 
 def dagger(pose: str, humanoids: int, rollout_steps: int, rounds: tuple[float, ...],
            gradient_steps: int, candidates: int, horizon: int, sigma: float,
            seed: int = 0) -> None:
+    from mocapkit.rl.dagger import pretrain_policy
     from mocapkit.rl.lowlevel import build_learner, lowlevel_preset
     from mocapkit.rl.mppi import MPPIConfig, MPPITracker
     from mocapkit.rl.rollout import observation_vector
-    from mocapkit.rl.tracking_ppo import pretrain_policy
 
     config = lowlevel_preset("cpu", latent_dim=LATENT_DIM)
     clips, latents = [standing_clip(pose)], [np.zeros((FRAMES, LATENT_DIM), np.float32)]
@@ -187,7 +187,7 @@ def dagger(pose: str, humanoids: int, rollout_steps: int, rounds: tuple[float, .
         learner, layout = build_learner(config)
         started = time.perf_counter()
         error = pretrain_policy(learner, env, layout, gradient_steps, teacher, seed,
-                                rounds=rounds, rollout_steps=rollout_steps)
+                                shares=rounds, rollout_steps=rollout_steps)
         seconds = time.perf_counter() - started
         # the student alone, its mean actions, 16 humanoids for the clip's first 10 s
         test = TrackingEnv(clips, 16, config.env_config(), latents=latents, seed=seed + 1)

@@ -151,13 +151,19 @@ def stop(processes: Sequence[multiprocessing.process.BaseProcess], grace_s: floa
             process.join()
 
 
-def pool(workers: int) -> multiprocessing.pool.Pool:
+def pool(workers: int, initializer: Callable | None = None,
+         initargs: tuple = ()) -> multiprocessing.pool.Pool:
     """A pool of ``workers`` spawned ``"parent"``-mode processes with this process's
-    settings; ``terminate()`` it on the way out."""
+    settings, each then running ``initializer(*initargs)``; ``terminate()`` it on the way
+    out."""
     return multiprocessing.get_context("spawn").Pool(
-        workers, initializer=_prepare_pool_worker, initargs=(os.getpid(), settings()))
+        workers, initializer=_prepare_pool_worker,
+        initargs=(os.getpid(), settings(), initializer, initargs))
 
 
-def _prepare_pool_worker(parent_pid: int, values: dict[str, Any]) -> None:
+def _prepare_pool_worker(parent_pid: int, values: dict[str, Any], initializer: Callable | None,
+                         initargs: tuple) -> None:
     if not _prepare(parent_pid, values, "parent"):
         os._exit(0)
+    if initializer is not None:
+        initializer(*initargs)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -25,10 +24,10 @@ def test_a_plan_that_falls_costs_more_than_one_that_holds_the_pose():
     env = _standing()
     config = MPPIConfig(candidates=2, horizon=20)
     tracker = MPPITracker(env, config)
-    mujoco.mj_getState(tracker.model, env.physics.datas[0], tracker._state, tracker._kind)
     holding = tracker.following(0, 0, config.horizon)
     falling = np.zeros_like(holding)
-    costs = tracker.plan_costs(np.stack([holding, falling]), tracker._reference(0, 0))
+    costs = tracker.plan_costs(tracker.state_of(0), np.stack([holding, falling]),
+                               tracker.reference(0, 0))
     assert costs[1] > costs[0] + config.fail_penalty  # at least one failed frame more
     assert costs[0] < 0.1 * config.horizon  # holding the pose tracks it within 0.1 a frame
 
@@ -39,6 +38,31 @@ def test_same_seed_same_controls():
     one, two, three = first.act(), second.act(), other.act()
     assert one.shape == (1, 56) and np.array_equal(one, two)
     assert not np.array_equal(one, three)
+
+
+def test_worker_processes_plan_the_same_controls():
+    """Each humanoid's noise is its own: two processes give the controls one does."""
+    config = MPPIConfig(candidates=4, horizon=5)
+    alone = MPPITracker(_standing(num_envs=3), config, seed=2)
+    pooled = MPPITracker(_standing(num_envs=3), config, seed=2, processes=2)
+    try:
+        for _ in range(2):
+            one, two = alone.act(), pooled.act()
+            assert np.array_equal(one, two)
+            alone.env.step(one)
+            pooled.env.step(two)
+    finally:
+        pooled.close()
+    assert pooled._pool is None
+
+
+def test_a_coarser_rollout_simulation_plans_close_controls():
+    """Plans simulated at 0.01 s steps (half the physics) aim at the same pose."""
+    fine = MPPITracker(_standing(), MPPIConfig(candidates=8, horizon=10), seed=0)
+    coarse = MPPITracker(_standing(), MPPIConfig(candidates=8, horizon=10,
+                                                 rollout_timestep=0.01), seed=0)
+    assert coarse.rollouts.substeps == 3 and fine.rollouts.substeps == 6
+    assert np.abs(fine.act() - coarse.act()).mean() < 0.05
 
 
 def test_act_plans_for_every_humanoid_and_restart_resets_the_plan():

@@ -36,14 +36,11 @@ from mocapkit.envs.tracking import (
 )
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
+from mocapkit.rl.dagger import DaggerConfig, build_teacher, distil, pretrain_on_references
 from mocapkit.rl.networks import ComicPolicy, LatentPolicy, ObservationLayout, ValueNetwork
 from mocapkit.rl.ppo import PPOConfig, check_whole_iterations
 from mocapkit.rl.rollout import RolloutCollector, evaluate_from_clip_starts, evaluate_tracking
-from mocapkit.rl.tracking_ppo import (
-    TrackingPPOCollector,
-    TrackingPPOLearner,
-    pretrain_on_references,
-)
+from mocapkit.rl.tracking_ppo import TrackingPPOCollector, TrackingPPOLearner
 from mocapkit.rl.vmpo import VMPOConfig, VMPOLearner, update
 from mocapkit.train.config import TrainConfig, replace_config
 from mocapkit.train.distributed import DistContext
@@ -62,6 +59,10 @@ ENV_STREAM = 2
 """`stream_seed` key of the environments' episode starts."""
 BC_STREAM = 4
 """`stream_seed` key of the reference pretraining's minibatches."""
+DAGGER_STREAM = 5
+"""`stream_seed` key of the distillation's environments, teacher and minibatches."""
+DAGGER_DIR = "dagger"
+"""The run's folder of the distillation's rounds (`dagger.distil`)."""
 
 
 @dataclass
@@ -102,6 +103,8 @@ class LowLevelTrainConfig(TrainConfig):
     bc_steps: int = 0  # ppo: steps pretraining the policy on the references (`tracking_ppo`)
     bc_lead: int = 2  # ppo: frames ahead of the reference pose that pretraining aims at
     assist_iterations: int = 0  # ppo: iterations the root assist (`envs.assist`) anneals over
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)  # ppo: distil a teacher first
+    teacher_processes: int = 1  # the planning teacher's processes (no change to the numbers)
     preset: str | None = None  # the defaults started from: paper | cpu (`LOWLEVEL_PRESETS`)
 
     kind: typing.ClassVar[str] = "lowlevel"
@@ -109,6 +112,7 @@ class LowLevelTrainConfig(TrainConfig):
         "algorithm": "vmpo", "residual_actions": True, "bc_steps": 0, "bc_lead": 2,
         "preset": None, "eval_episodes": 32, "eval_seconds": 10.0,
         "eval_termination_threshold": 0.3, "assist_iterations": 0,
+        "dagger": dataclasses.asdict(DaggerConfig()), "teacher_processes": 1,
         "ppo": dataclasses.asdict(PPOConfig(unroll=32, epochs=5, minibatches=4, gamma=0.95,
                                             reward_scale=1.0, init_std=0.1)),
     }
@@ -130,11 +134,14 @@ class LowLevelTrainConfig(TrainConfig):
                      eval_termination_threshold=above(0.0), time_limit=optional(above(0.0)),
                      min_steps=at_least(1), comic_latent_dim=at_least(1), eval_envs=at_least(1),
                      eval_episodes=at_least(1), eval_seconds=above(0.0), bc_steps=at_least(0),
+                     teacher_processes=at_least(1),
                      assist_iterations=at_least(0),
                      bc_lead=at_least(1))
 
         if self.assist_iterations and self.algorithm != "ppo":
             raise UsageError("--assist-iterations needs the PPO recipe (--preset cpu)")
+        if self.dagger.rounds and self.algorithm != "ppo":
+            raise UsageError("--dagger-rounds needs the PPO recipe (--preset cpu)")
         if self.algorithm == "ppo":
             if self.policy != "vmpo-latent":
                 raise UsageError("--policy-kind comic trains with V-MPO only (--preset paper)")
@@ -286,6 +293,26 @@ class LowLevelEvaluation:
         return self.latest
 
 
+def distil_teacher(config: LowLevelTrainConfig, data: LowLevelData, learner: TrackingPPOLearner,
+                   layout: ObservationLayout, run: RunDir, ctx: DistContext,
+                   evaluate: "LowLevelEvaluation") -> None:
+    """``config.dagger``'s rounds (`dagger.distil`) on ``dagger.humanoids`` humanoids of the
+    training clips, kept in RUN/dagger/ (a rerun continues them), each followed by the run's
+    evaluation (RUN/dagger/rounds.csv). One process only: the ranks would fit apart."""
+    if ctx.world_size > 1:
+        raise UsageError("--dagger-rounds runs in one process (not under torchrun)")
+    dagger = config.dagger
+    seed = stream_seed(config.seed, DAGGER_STREAM)
+    env = TrackingEnv(data.clips, dagger.humanoids, config.env_config(), latents=data.latents,
+                      seed=seed)
+    teacher = build_teacher(dagger, env, seed, config.teacher_processes)
+    try:
+        distil(learner, env, layout, teacher, dagger, seed, run.path / DAGGER_DIR,
+               evaluate=evaluate, report=lambda line: print(f"dagger: {line}", flush=True))
+    finally:
+        teacher.close()
+
+
 def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: DistContext
              ) -> tuple[VMPOLearner | TrackingPPOLearner, LoopResult, LowLevelEvaluation]:
     """The RL training of `fit_lowlevel`: this process's environments and collector, then
@@ -301,9 +328,12 @@ def run_vmpo(config: LowLevelTrainConfig, data: LowLevelData, run: RunDir, ctx: 
     evaluate = LowLevelEvaluation(config, data, layout, ctx.device)
     validate = evaluate if config.eval_every else None
     if isinstance(learner, TrackingPPOLearner):
-        if config.bc_steps and run.latest_checkpoint() is None:  # a fresh run: pretrain
-            pretrain_on_references(learner, env, layout, config.bc_steps, config.bc_lead,
-                                   stream_seed(config.seed, BC_STREAM, ctx.rank))
+        if run.latest_checkpoint() is None:  # a fresh run: pretrain
+            if config.bc_steps:
+                pretrain_on_references(learner, env, layout, config.bc_steps, config.bc_lead,
+                                       stream_seed(config.seed, BC_STREAM, ctx.rank))
+            if config.dagger.rounds:
+                distil_teacher(config, data, learner, layout, run, ctx, evaluate)
         collector = TrackingPPOCollector(env, learner, layout, learner.config, config.seed,
                                          ctx.rank, ctx.device, config.assist_iterations)
         result = train_loop(learner, callable_batches(collector.sample), config, run, ctx,

@@ -11,6 +11,10 @@ and ``fail_penalty`` for every frame whose error is past ``fail_error`` (the ter
 threshold). The executed controls are the first step of the candidates' softmin-weighted mean
 (temperature: ``temperature`` x the gap between the median and the best cost).
 
+Each humanoid's plans draw their noise from a generator of its own (seeded by the seed and
+its index), so the controls do not depend on ``processes``: with more than one, the humanoids'
+plans are made in that many worker processes (`mocapkit.workers.pool`).
+
 No learning: it keeps the V2020 humanoid up where learned policies fall within 2 s (the whole
 10 s of a standing clip and of the DeepMimic walk: docs/lowlevel.md), at about 1 s of compute per
 control step with the defaults (64 x 30 steps: 11,520 physics steps). It labels states for a
@@ -19,12 +23,15 @@ student policy (DAgger), not a controller to ship.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
-from mocapkit.checks import above, at_least, check_fields, one_of
+from mocapkit import workers
+from mocapkit.checks import above, at_least, check_fields, one_of, optional
 from mocapkit.envs.rewards import tracking_error
 from mocapkit.envs.tracking import TrackingEnv
 
@@ -45,30 +52,128 @@ class MPPIConfig:
     fail_error: float = 0.3  # the termination error past which a frame counts as failed
     fail_penalty: float = 10.0  # added per failed frame
     actuators: str = "legs"  # legs | all
+    rollout_timestep: float | None = None  # s per physics step in the plans (None: the env's)
 
     def __post_init__(self) -> None:
         check_fields(self, candidates=at_least(1), horizon=at_least(1), sigma=above(0.0),
-                     temperature=above(0.0), actuators=one_of(*PERTURBED_ACTUATORS))
+                     temperature=above(0.0), actuators=one_of(*PERTURBED_ACTUATORS),
+                     rollout_timestep=optional(above(0.0)))
+
+
+class Rollouts(NamedTuple):
+    """What a plan's rollouts need besides the model: the tracked quantities' addresses and
+    the stepping (picklable, for the worker processes)."""
+
+    joint_qpos_adr: np.ndarray  # (56,) qpos addresses of the hinges
+    tracked_bodies: np.ndarray  # (31,) bodies whose positions the error compares
+    root_frame: int  # the body whose subtree is the walker (centre of mass)
+    substeps: int  # physics steps per control step
+    control_timestep: float  # s
+
+
+def rollout_costs(model: mujoco.MjModel, scratch: mujoco.MjData, state: np.ndarray,
+                  candidates: np.ndarray, reference: dict[str, np.ndarray],
+                  rollouts: Rollouts, config: MPPIConfig) -> np.ndarray:
+    """(K,) cost of each of ``candidates`` (K, H, 56) rolled out in ``scratch`` from the
+    integration ``state`` (``mj_getState``) against ``reference`` (`MPPITracker.reference`)."""
+    costs = np.zeros(len(candidates))
+    kind = mujoco.mjtState.mjSTATE_INTEGRATION
+    for k, plan in enumerate(candidates):
+        mujoco.mj_setState(model, scratch, state, kind)
+        mujoco.mj_kinematics(model, scratch)
+        mujoco.mj_comPos(model, scratch)
+        previous = scratch.subtree_com[rollouts.root_frame].copy()
+        for h, controls in enumerate(plan):
+            scratch.ctrl[:] = controls
+            for _ in range(rollouts.substeps):
+                mujoco.mj_step(model, scratch)
+            mujoco.mj_kinematics(model, scratch)
+            mujoco.mj_comPos(model, scratch)
+            com = scratch.subtree_com[rollouts.root_frame]
+            error = tracking_error(scratch.qpos[rollouts.joint_qpos_adr],
+                                   reference["joints"][h],
+                                   scratch.xpos[rollouts.tracked_bodies].reshape(-1),
+                                   reference["body_positions"][h])
+            com_error = com - reference["center_of_mass"][h]
+            velocity_error = ((com - previous) / rollouts.control_timestep
+                              - reference["center_of_mass_velocity"][h])
+            previous = com.copy()
+            costs[k] += (error + config.com_weight * com_error @ com_error
+                         + config.com_velocity_weight * velocity_error @ velocity_error
+                         + config.fail_penalty * (error > config.fail_error))
+    return costs
+
+
+def improve_plan(model: mujoco.MjModel, scratch: mujoco.MjData, state: np.ndarray,
+                 plan: np.ndarray, reference: dict[str, np.ndarray], rng: np.random.Generator,
+                 perturbed: np.ndarray, rollouts: Rollouts, config: MPPIConfig) -> np.ndarray:
+    """One MPPI update of ``plan`` (H, 56) from ``state``: the softmin-weighted mean (H, 56)
+    of the plan and ``config.candidates - 1`` noisy variants of the ``perturbed`` controls."""
+    horizon = config.horizon
+    ramp = np.linspace(0.0, 1.0, horizon)[None, :, None]
+    knots = config.sigma * rng.standard_normal((config.candidates, 2, len(perturbed)))
+    noise = np.zeros((config.candidates, horizon, model.nu))
+    noise[:, :, perturbed] = knots[:, :1] * (1.0 - ramp) + knots[:, 1:] * ramp
+    noise[0] = 0.0  # the previous plan itself is a candidate
+    candidates = (plan[None] + noise).clip(-1.0, 1.0)
+    costs = rollout_costs(model, scratch, state, candidates, reference, rollouts, config)
+    spread = max(1e-9, config.temperature * (np.median(costs) - costs.min()))
+    weights = np.exp(-(costs - costs.min()) / spread)
+    return np.einsum("k,khu->hu", weights / weights.sum(), candidates)
+
+
+_WORKER_ROLLOUTS: tuple[mujoco.MjModel, mujoco.MjData] | None = None
+
+
+def _start_worker(model: mujoco.MjModel) -> None:
+    global _WORKER_ROLLOUTS
+    _WORKER_ROLLOUTS = (model, mujoco.MjData(model))
+
+
+def _improve(task: tuple, model: mujoco.MjModel, scratch: mujoco.MjData
+             ) -> tuple[np.ndarray, dict]:
+    """`improve_plan` on a picklable task (its generator travels as its state); the new plan
+    and the generator's state after it."""
+    state, plan, reference, rng_state, perturbed, rollouts, config = task
+    rng = np.random.default_rng()
+    rng.bit_generator.state = rng_state
+    plan = improve_plan(model, scratch, state, plan, reference, rng, perturbed, rollouts,
+                        config)
+    return plan, rng.bit_generator.state
+
+
+def _improve_in_worker(task: tuple) -> tuple[np.ndarray, dict]:
+    return _improve(task, *_WORKER_ROLLOUTS)
 
 
 class MPPITracker:
     """Plans controls for every humanoid of ``env`` (a `TrackingEnv`); ``seed`` seeds the
-    candidates' noise (same seed and states, same controls). Call `act` before each
-    ``env.step`` and `restart` for the humanoids whose episodes the step ended."""
+    candidates' noise (same seed and states, same controls, whatever ``processes``). Call
+    `act` before each ``env.step`` and `restart` for the humanoids whose episodes the step
+    ended; `close` stops the worker processes."""
 
-    def __init__(self, env: TrackingEnv, config: MPPIConfig = MPPIConfig(), seed: int = 0):
-        self.env, self.config = env, config
+    def __init__(self, env: TrackingEnv, config: MPPIConfig = MPPIConfig(), seed: int = 0,
+                 processes: int = 1):
+        self.env, self.config, self.processes = env, config, processes
         self.model = env.physics.model
-        self._scratch = mujoco.MjData(self.model)
+        self.rollout_model, substeps = self.model, env.substeps
+        if config.rollout_timestep is not None:  # a coarser simulation for the plans
+            self.rollout_model = copy.copy(self.model)
+            self.rollout_model.opt.timestep = config.rollout_timestep
+            substeps = max(1, int(round(env.control_timestep / config.rollout_timestep)))
+        index = env.physics.index
+        self.rollouts = Rollouts(index.joint_qpos_adr, index.tracked_bodies,
+                                 int(self.model.body_parentid[index.root_body]), substeps,
+                                 env.control_timestep)
+        self.scratch = mujoco.MjData(self.rollout_model)
         self._kind = mujoco.mjtState.mjSTATE_INTEGRATION
-        self._state = np.empty(mujoco.mj_stateSize(self.model, self._kind))
-        self._rng = np.random.default_rng(seed)
+        self._rngs = [np.random.default_rng([seed, env_id]) for env_id in range(env.num_envs)]
         names = [self.model.actuator(i).name for i in range(self.model.nu)]
         parts = PERTURBED_ACTUATORS[config.actuators]
         self.perturbed = np.array([i for i, name in enumerate(names)
                                    if any(part in name for part in parts)])
-        self._ramp = np.linspace(0.0, 1.0, config.horizon)[None, :, None]
         self.plans = np.zeros((env.num_envs, config.horizon, self.model.nu))
+        self._pool = None
         self.restart(np.arange(env.num_envs))
 
     def following(self, env_id: int, start: int, count: int) -> np.ndarray:
@@ -83,64 +188,56 @@ class MPPITracker:
             self.plans[env_id] = self.following(env_id, int(self.env.time_step[env_id]),
                                                 self.config.horizon)
 
+    def get_state(self) -> dict:
+        """The plans and the noise generators (a resumed labelling goes on identically)."""
+        return {"plans": self.plans.copy(), "rngs": [r.bit_generator.state for r in self._rngs]}
+
+    def set_state(self, state: dict) -> None:
+        self.plans[:] = np.asarray(state["plans"])
+        for rng, saved in zip(self._rngs, state["rngs"]):
+            rng.bit_generator.state = saved
+
+    def state_of(self, env_id: int) -> np.ndarray:
+        """Humanoid ``env_id``'s integration state (``mj_getState``), where its plans start."""
+        state = np.empty(mujoco.mj_stateSize(self.model, self._kind))
+        mujoco.mj_getState(self.model, self.env.physics.datas[env_id], state, self._kind)
+        return state
+
     def act(self) -> np.ndarray:
         """(N, 56) controls for the next ``env.step``; every plan moves on a step."""
-        return np.stack([self._plan(env_id) for env_id in range(self.env.num_envs)])
+        env_ids = range(self.env.num_envs)
+        starts = [int(self.env.time_step[env_id]) for env_id in env_ids]
+        tasks = [(self.state_of(env_id), self.plans[env_id], self.reference(env_id, start),
+                  self._rngs[env_id].bit_generator.state, self.perturbed, self.rollouts,
+                  self.config) for env_id, start in zip(env_ids, starts)]
+        if self.processes > 1:
+            if self._pool is None:
+                self._pool = workers.pool(self.processes, _start_worker, (self.rollout_model,))
+            results = self._pool.map(_improve_in_worker, tasks)
+        else:
+            results = [_improve(task, self.rollout_model, self.scratch) for task in tasks]
+        controls = np.empty((self.env.num_envs, self.model.nu))
+        for env_id, start, (plan, rng_state) in zip(env_ids, starts, results):
+            self._rngs[env_id].bit_generator.state = rng_state
+            controls[env_id] = plan[0]
+            self.plans[env_id] = np.concatenate(
+                [plan[1:], self.following(env_id, start + self.config.horizon, 1)])
+        return controls
 
-    def _plan(self, env_id: int) -> np.ndarray:
-        config, model = self.config, self.model
-        mujoco.mj_getState(model, self.env.physics.datas[env_id], self._state, self._kind)
-        start = int(self.env.time_step[env_id])
-        reference = self._reference(env_id, start)
-        knots = config.sigma * self._rng.standard_normal((config.candidates, 2,
-                                                          len(self.perturbed)))
-        noise = np.zeros((config.candidates, config.horizon, model.nu))
-        noise[:, :, self.perturbed] = knots[:, :1] * (1.0 - self._ramp) + knots[:, 1:] * \
-            self._ramp
-        noise[0] = 0.0  # the previous plan itself is a candidate
-        candidates = (self.plans[env_id][None] + noise).clip(-1.0, 1.0)
-        costs = self.plan_costs(candidates, reference)
-        spread = max(1e-9, config.temperature * (np.median(costs) - costs.min()))
-        weights = np.exp(-(costs - costs.min()) / spread)
-        plan = np.einsum("k,khu->hu", weights / weights.sum(), candidates)
-        self.plans[env_id] = np.concatenate([plan[1:], self.following(env_id, start +
-                                                                      config.horizon, 1)])
-        return plan[0]
+    def close(self) -> None:
+        """Stop the worker processes (if any)."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
 
-    def plan_costs(self, candidates: np.ndarray, reference: dict[str, np.ndarray]
-                   ) -> np.ndarray:
-        """(K,) cost of each of ``candidates`` (K, H, 56) rolled out from the state `_plan`
-        saved, against ``reference`` (`_reference`)."""
-        config, model, scratch = self.config, self.model, self._scratch
-        index, substeps = self.env.physics.index, self.env.substeps
-        dt = self.env.control_timestep
-        root_frame = int(model.body_parentid[index.root_body])
-        costs = np.zeros(len(candidates))
-        for k, plan in enumerate(candidates):
-            mujoco.mj_setState(model, scratch, self._state, self._kind)
-            mujoco.mj_kinematics(model, scratch)
-            mujoco.mj_comPos(model, scratch)
-            previous = scratch.subtree_com[root_frame].copy()
-            for h, controls in enumerate(plan):
-                scratch.ctrl[:] = controls
-                for _ in range(substeps):
-                    mujoco.mj_step(model, scratch)
-                mujoco.mj_kinematics(model, scratch)
-                mujoco.mj_comPos(model, scratch)
-                com = scratch.subtree_com[root_frame]
-                error = tracking_error(scratch.qpos[index.joint_qpos_adr],
-                                       reference["joints"][h],
-                                       scratch.xpos[index.tracked_bodies].reshape(-1),
-                                       reference["body_positions"][h])
-                com_error = com - reference["center_of_mass"][h]
-                velocity_error = (com - previous) / dt - reference["center_of_mass_velocity"][h]
-                previous = com.copy()
-                costs[k] += (error + config.com_weight * com_error @ com_error
-                             + config.com_velocity_weight * velocity_error @ velocity_error
-                             + config.fail_penalty * (error > config.fail_error))
-        return costs
+    def plan_costs(self, state: np.ndarray, candidates: np.ndarray,
+                   reference: dict[str, np.ndarray]) -> np.ndarray:
+        """(K,) cost of each of ``candidates`` (K, H, 56) from ``state`` (`state_of`)."""
+        return rollout_costs(self.rollout_model, self.scratch, state, candidates, reference,
+                             self.rollouts, self.config)
 
-    def _reference(self, env_id: int, start: int) -> dict[str, np.ndarray]:
+    def reference(self, env_id: int, start: int) -> dict[str, np.ndarray]:
         """The reference over the plan's frames start + 1 ... start + horizon: joints (H, 56),
         body_positions (H, 93), center_of_mass (H, 3) and its velocity (H, 3) m/s."""
         refs, clip = self.env.references, self.env.clip_index[env_id]

@@ -7,8 +7,8 @@ act(proprioception, z, XY offset) interface as the V-MPO policy, and what made i
 - **Actions relative to the current pose** (``residual``): the policy's mean is the control
   that holds the current joint angles plus the network's output, so an untrained policy stands
   still instead of driving every joint to the middle of its range (and falling in 0.3 s).
-- **Pretrained on the references** (`pretrain_on_references`, before the first iteration;
-  `pretrain_policy` takes any `Teacher`, e.g. the planning teacher `mppi.MPPITracker`):
+- **Pretrained on the references** (`dagger.pretrain_on_references`, before the first
+  iteration; `dagger.distil` takes any teacher, e.g. the planning teacher `mppi.MPPITracker`):
   the policy's mean is fitted to the controls that aim every actuator at the reference pose
   ``bc_lead`` frames ahead, on the states that following those controls (then a half-and-half
   mix with the policy's own actions: DAgger) leads to. In about a CPU-minute it learns to read
@@ -24,8 +24,6 @@ and the normalisers are buffers of the model).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -200,109 +198,3 @@ class TrackingPPOCollector(EnvStateCheckpoint, UnrollCollector):
                "train_episode_return": self.episode_return / episodes}
         self._reset_counters()
         return out
-
-
-
-
-class Teacher(Protocol):
-    """What labels the pretraining's states: ``act()`` -> (N, 56) controls for the current
-    state of every humanoid of the environment, ``restart(env_ids)`` after their episodes
-    ended (`ReferenceFollowing`; the planning teacher `mppi.MPPITracker`)."""
-
-    def act(self) -> np.ndarray: ...
-
-    def restart(self, env_ids: np.ndarray) -> None: ...
-
-
-class ReferenceFollowing:
-    """The controls that aim every actuator at the reference pose ``lead`` frames ahead of
-    each humanoid of ``env`` (they read the reference, so they are labels, not a policy)."""
-
-    def __init__(self, env: TrackingEnv, lead: int):
-        self.env, self.lead = env, lead
-
-    def act(self) -> np.ndarray:
-        return self.env.reference_controls(self.env.clip_index, self.env.time_step + self.lead)
-
-    def restart(self, env_ids: np.ndarray) -> None:
-        pass
-
-
-def dagger_rollout(env: TrackingEnv, layout: ObservationLayout, steps: int, teacher: Teacher,
-                   act, teacher_share: float, noise: float, generator: np.random.Generator
-                   ) -> tuple[Tensor, Tensor]:
-    """Reset ``env``, step it ``steps`` times and return (observations (steps x N,
-    layout.size), labels (steps x N, 56)): each label is ``teacher``'s control; the humanoids
-    act with that label (a share ``teacher_share`` of the steps, drawn per humanoid and step)
-    or with ``act(observation vectors)``, plus N(0, ``noise``^2), so that the states are the
-    ones a policy meets (DAgger)."""
-    observations, labels = [], []
-    vector = observation_vector(env.reset(), layout)
-    teacher.restart(np.arange(env.num_envs))
-    for _ in range(steps):
-        label = teacher.act()
-        with torch.no_grad():
-            own = act(torch.from_numpy(vector)).numpy().astype(np.float64)
-        use_label = generator.random(env.num_envs) < teacher_share
-        action = np.where(use_label[:, None], label, own)
-        action = action + noise * generator.standard_normal(action.shape)
-        observations.append(vector)
-        labels.append(label.astype(np.float32))
-        observed, _, terminated, truncated, _ = env.step(action.clip(-1.0, 1.0))
-        ended = np.flatnonzero(terminated | truncated)
-        if len(ended):
-            teacher.restart(ended)
-        vector = observation_vector(observed, layout)
-    return torch.from_numpy(np.concatenate(observations)), torch.from_numpy(np.concatenate(labels))
-
-
-BC_ROUNDS = (1.0, 0.5)
-"""Pretraining rounds: the share of steps acted by the teacher's labels in each (DAgger's
-beta); each round collects `BC_ROLLOUT_STEPS` steps on every humanoid."""
-BC_ROLLOUT_STEPS = 100
-BC_ACTION_NOISE = 0.05
-
-
-def pretrain_on_references(learner: TrackingPPOLearner, env: TrackingEnv,
-                           layout: ObservationLayout, steps: int, lead: int, seed: int,
-                           batch_size: int = 256, lr: float = 1e-3) -> float:
-    """`pretrain_policy` on reference-following labels (`ReferenceFollowing` ``lead`` frames
-    ahead): ``train lowlevel --preset cpu``'s start."""
-    return pretrain_policy(learner, env, layout, steps, ReferenceFollowing(env, lead), seed,
-                           batch_size=batch_size, lr=lr)
-
-
-def pretrain_policy(learner: TrackingPPOLearner, env: TrackingEnv, layout: ObservationLayout,
-                    steps: int, teacher: Teacher, seed: int, rounds: Sequence[float] = BC_ROUNDS,
-                    rollout_steps: int = BC_ROLLOUT_STEPS, batch_size: int = 256,
-                    lr: float = 1e-3) -> float:
-    """Fit the policy's mean to ``teacher``'s labels by MSE (DAgger over ``rounds``, each the
-    teacher's share of the acting, states from `dagger_rollout`), ``steps`` gradient steps in
-    all; both normalisers' statistics start from the first round's observations. Returns the
-    last steps' mean squared error. The std and the value network stay as they are."""
-    policy = learner.policy
-    generator = np.random.default_rng(seed)
-    torch_generator = torch.Generator().manual_seed(seed)
-    optimizer = torch.optim.Adam(policy.mean.parameters(), lr=lr)
-    observations, labels, recent = [], [], []
-    for round_index, share in enumerate(rounds):
-        observed, label = dagger_rollout(env, layout, rollout_steps, teacher, learner.act,
-                                         share, BC_ACTION_NOISE, generator)
-        observations.append(observed)
-        labels.append(label)
-        if round_index == 0:
-            policy.norm.update(observed.index_select(-1, policy.columns))
-            learner.value_norm.update(observed)
-        every = torch.cat(observations)
-        inputs, offsets = policy.normalise(every), policy.pose_controls(every)
-        targets = torch.cat(labels)
-        for _ in range(steps // len(rounds)):
-            rows = torch.randint(len(inputs), (min(batch_size, len(inputs)),),
-                                 generator=torch_generator)
-            mean, _ = policy.head(inputs[rows], offsets[rows])
-            loss = (mean - targets[rows]).square().mean()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            recent = (recent + [loss.item()])[-50:]
-    return float(np.mean(recent)) if recent else float("nan")

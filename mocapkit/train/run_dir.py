@@ -34,7 +34,7 @@ _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
 RESUMABLE_CHANGES = frozenset({"steps", "samples", "checkpoint_every", "log_every",
                                "eval_every", "keep_checkpoints", "num_workers", "device", "data",
                                "latents", "threads", "threads_chosen", "torch_threads",
-                               "eval_envs"})
+                               "eval_envs", "teacher_processes"})
 """Settings a resumed run may change without changing its results (input paths included: a
 moved dataset is still checked by its manifest hash, the checkpoint's provenance); ``steps``
 and ``samples`` extend a run as if it had been started with the new count."""
