@@ -168,14 +168,18 @@ def _numbers(text: str | None, flag: str) -> tuple[float, ...] | None:
 
 @command(writes=True, reads=True)
 def lowlevel_report(
-    run: Path = typer.Argument(..., help="A finished `train lowlevel` run."),
+    run: Path = typer.Argument(..., help="A finished `train lowlevel` run, or shipped (the "
+                               "controller mocapkit ships)."),
     data: Path = typer.Option(..., "--data", help="Motion dataset whose clips it tracks."),
     out: Path = typer.Option(..., "--out", "-o", help="New directory for report.json, the "
                              "pictures and the simulated motion dataset."),
     latents: Path = typer.Option(None, "--latents", help="The latent dataset of --data "
                                  "(default: the run's own)."),
-    prior: Path = typer.Option(None, "--prior", help="A `train prior` run on those latents: "
-                               "random walks driven by its samples too."),
+    vae: Path = typer.Option(None, "--vae", help="Or encode --data here with this `train vae` "
+                             "run (the one the controller's latents came from; default for "
+                             "RUN shipped: the shipped VAE)."),
+    prior: Path = typer.Option(None, "--prior", help="A `train prior` run on those latents, "
+                               "or shipped: random walks driven by its samples too."),
     episodes: int = typer.Option(10, "--episodes", min=1, help="Tracking episodes per clip "
                                  "(random starts, 10 s or to the clip's end)."),
     seed: int = SEED, threads: int = THREADS,
@@ -188,14 +192,16 @@ def lowlevel_report(
     a motion dataset, MCAP viewable in Foxglove).
 
     Example: mocapkit lowlevel-report runs/lowlevel --data data/dm --out runs/lowlevel-report
+
+    Example: mocapkit lowlevel-report shipped --data data/dm --out runs/shipped-report
     """
     from mocapkit import threads as thread_rule
     from mocapkit.cli.common import console
     from mocapkit.pipelines.lowlevel import report_lowlevel
 
     thread_rule.apply(thread_rule.choose_threads(threads or 0, large_work=False))
-    report = report_lowlevel(run, data, out, latents=latents, prior=prior, episodes=episodes,
-                             seed=seed or 0)
+    report = report_lowlevel(run, data, out, latents=latents, vae=vae, prior=prior,
+                             episodes=episodes, seed=seed or 0)
     for clip, figures in report["per_clip"].items():
         console.print(f"{clip}: reward/step {figures['reward_per_step']:.3f} (full "
                       f"{figures['reward_per_step_full']:.3f}), completion "

@@ -18,7 +18,7 @@ import numpy as np
 from mocapkit import provenance
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.envs.references import REFERENCE_ARRAYS
-from mocapkit.errors import UsageError
+from mocapkit.errors import ProvenanceError, UsageError
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
 from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel
@@ -73,6 +73,22 @@ def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, ou
     return train(fit_lowlevel, config, data, out, resume=resume, ctx=ctx)
 
 
+def encoded_latents(vae: str | Path, policy: Any, dataset: Any) -> list[np.ndarray]:
+    """The latents (T_c, d) float32 of every clip of ``dataset`` by the VAE run ``vae``
+    (``shipped``), which must be the one whose latents ``policy`` was trained on."""
+    from mocapkit.models.encoding import encode_features
+    from mocapkit.models.vae import VAE_FEATURES_KEY
+    from mocapkit.runs import load_run
+
+    encoder = load_run(vae, expect="vae", flag="--vae ")
+    trained_on = policy.provenance.get(provenance.ENCODER_CHECKPOINT)
+    if trained_on != encoder.checkpoint_sha256:
+        raise ProvenanceError(f"--vae {vae}: not the VAE whose latents the controller was "
+                              "trained on")
+    return [np.tanh(encode_features(encoder.model, clip.arrays[VAE_FEATURES_KEY])[0])
+            .astype(np.float32) for clip in dataset.iter_clips([VAE_FEATURES_KEY])]
+
+
 def _val_clip_ids(spec: str | None, clip_ids: list[str]) -> set[str]:
     """The clip ids of ``--val-clips`` (comma-separated whole clips), all in ``clip_ids`` and
     leaving at least one clip to train on."""
@@ -91,29 +107,35 @@ def _val_clip_ids(spec: str | None, clip_ids: list[str]) -> set[str]:
 
 
 def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
-                    latents: str | Path | None = None, prior: str | Path | None = None,
-                    episodes: int = 10, seed: int = 0) -> dict[str, Any]:
+                    latents: str | Path | None = None, vae: str | Path | None = None,
+                    prior: str | Path | None = None, episodes: int = 10,
+                    seed: int = 0) -> dict[str, Any]:
     """`mocapkit lowlevel-report`: `lowlevel_report.lowlevel_report` of the finished `train
-    lowlevel` run ``run`` on the clips of ``data`` with their ``latents`` (default: the run's
-    latent dataset, which must encode ``data``), built in a staging folder and moved to the
-    new folder ``out`` complete. Returns report.json's content."""
+    lowlevel` run ``run`` (or ``shipped``) on the clips of ``data``, with their ``latents``
+    (default: the run's latent dataset, which must encode ``data``) or, with ``vae`` (default
+    for ``shipped``: the shipped VAE), latents encoded here; built in a staging folder and
+    moved to the new folder ``out`` complete. Returns report.json's content."""
     from mocapkit.fileio import is_occupied
     from mocapkit.outputs import install_staged_dir, make_staging_dir
     from mocapkit.pipelines.lowlevel_report import lowlevel_report
-    from mocapkit.runs import load_run
+    from mocapkit.runs import SHIPPED, load_run
 
     out = Path(out)
     if is_occupied(out):
         raise UsageError(f"--out {out} exists and is not empty: choose another --out")
     policy = load_run(run, expect="lowlevel", flag="RUN ")
-    latents_path = latents or policy.config.latents
-    if latents_path is None:
-        raise UsageError("--latents is required: the run has no latent dataset")
     dataset = open_dataset(data, "motion", "--data")
-    latent_set = open_dataset(latents_path, "latent", "--latents")
-    check_encodes(latent_set, dataset)
     clips = list(dataset.iter_clips(REFERENCE_ARRAYS, full_precision=True))
-    clip_latents = clip_latents_of(latent_set, clips)
+    vae = vae if vae is not None or latents is not None or str(run) != SHIPPED else SHIPPED
+    if vae is not None:
+        clip_latents = encoded_latents(vae, policy, dataset)
+    else:
+        latents_path = latents or policy.config.latents
+        if latents_path is None:
+            raise UsageError("--latents or --vae is required: the run has no latent dataset")
+        latent_set = open_dataset(latents_path, "latent", "--latents")
+        check_encodes(latent_set, dataset)
+        clip_latents = clip_latents_of(latent_set, clips)
     prior_run = None if prior is None else load_run(prior, expect="prior", flag="--prior ")
     staging = make_staging_dir(out)
     report = lowlevel_report(policy, clips, clip_latents, staging, prior=prior_run,

@@ -14,13 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from mocapkit.bundle import data_summary
 from mocapkit.envs.goal_tasks import goal_task
 from mocapkit.errors import UsageError
 from mocapkit.fileio import atomic_path, read_json, write_json_atomic
 from mocapkit.kinematics import v2020
 from mocapkit.outputs import install_staged_dir, make_staging_dir, writes
 from mocapkit.pipelines.lowlevel_report import Episode, write_motion
-from mocapkit.pipelines.representation import check_prior_of_vae, open_dataset, recorded_input
+from mocapkit.pipelines.representation import check_prior_of_vae, default_vae, open_dataset
 from mocapkit.planning.episodes import EpisodeResult, run_episode
 from mocapkit.planning.planner import LatentPlanner, Plan, PlannerConfig, max_root_speed
 from mocapkit.plots.motion import _new_figure, _save
@@ -53,25 +54,22 @@ def _episode_path(out: Path, index: int) -> Path:
 def plan_stage(config: PlanConfig, progress=None) -> dict[str, Any]:
     """Run the missing episodes of ``config`` and write OUT's results; returns metrics.json."""
     task = goal_task(config.task)
-    for flag, value in (("--prior", config.prior), ("--vae", config.vae),
-                        ("--lowlevel", config.lowlevel)):
-        if value == "shipped" and not Path(value).exists():
-            raise UsageError(f"{flag} shipped: no humanoid controller, VAE or prior ships yet "
-                             "(the low level has not reached its floor: docs/lowlevel.md); "
-                             "give a run directory")
     out = Path(config.out)
     prior = load_run(config.prior, expect="prior", flag="--prior ")
-    vae_path = config.vae or recorded_input(prior.config.latents, "encoder_run", "--vae",
-                                             str(config.prior))
+    vae_path = config.vae or default_vae(config.prior, prior.config)
     vae = load_run(vae_path, expect="vae", flag="--vae ")
     check_prior_of_vae(prior, vae, config.prior, str(vae_path))
     speed = config.max_root_speed
     if speed is None:
-        data = read_run_config(vae_path, expect="vae", flag="--vae ").data
-        dataset = open_dataset(data, "motion", "the VAE's --data")
-        speed = max_root_speed([clip.arrays["qpos"] for clip in
-                                dataset.iter_clips(["qpos"], full_precision=True)],
-                               vae.config.model.dt)
+        summary = data_summary(vae.run)
+        if summary is not None:  # a bundled VAE: its data is not at hand
+            speed = float(summary["max_root_speed"])
+        else:
+            data = read_run_config(vae.run, expect="vae", flag="--vae ").data
+            dataset = open_dataset(data, "motion", "the VAE's --data")
+            speed = max_root_speed([clip.arrays["qpos"] for clip in
+                                    dataset.iter_clips(["qpos"], full_precision=True)],
+                                   vae.config.model.dt)
     lowlevel = None
     if config.lowlevel is not None:
         lowlevel = load_run(config.lowlevel, expect="lowlevel", flag="--lowlevel ")
@@ -79,10 +77,8 @@ def plan_stage(config: PlanConfig, progress=None) -> dict[str, Any]:
             raise UsageError(f"--lowlevel {config.lowlevel} reads {lowlevel.latent_size}-d "
                              f"latents, --vae {vae_path} makes "
                              f"{vae.config.model.latent_dim}-d ones")
-    resolved = dataclasses.replace(config, vae=str(Path(vae_path).resolve()),
-                                   prior=str(Path(config.prior).resolve()),
-                                   lowlevel=None if config.lowlevel is None
-                                   else str(Path(config.lowlevel).resolve()),
+    resolved = dataclasses.replace(config, vae=str(vae.run), prior=str(prior.run),
+                                   lowlevel=None if lowlevel is None else str(lowlevel.run),
                                    max_root_speed=speed, out=str(out.resolve()))
     _check_same_job(out, resolved)
     planner = LatentPlanner(vae.model, prior.model, config.planner, speed, vae.config.model.dt)

@@ -35,7 +35,7 @@ from mocapkit.models.prior import PriorConfig, offline_prior_config
 from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
 from mocapkit.plots.motion import MotionView
-from mocapkit.runs import load_run, read_run_config, run_kind
+from mocapkit.runs import SHIPPED, load_run, locate_run, read_run_config, run_kind
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.writer import FORMATS
 from mocapkit.train.config import PriorTrainConfig, VAETrainConfig
@@ -284,13 +284,23 @@ def recorded_input(latents_path: str | None, key: str, flag: str, prior: str) ->
                      f"name an existing one: pass {flag}")
 
 
+def default_vae(prior: str | Path, prior_config: PriorTrainConfig) -> str:
+    """The VAE of a prior when ``--vae`` is not given: the shipped one for the shipped prior,
+    else the encoder recorded by the latents it was trained on."""
+    if str(prior) == SHIPPED:
+        return SHIPPED
+    return recorded_input(prior_config.latents, "encoder_run", "--vae", str(prior))
+
+
 def resolve_sample_config(config: SampleConfig) -> SampleConfig:
     """Absolute paths, ``vae`` / ``data`` from the prior's latents when not given, and
     ``context_frames`` from the prior's ``seq_len``."""
-    prior_run = Path(config.prior).resolve()
+    prior_run = Path(locate_run(config.prior, "prior", "--prior ")).resolve()
     prior_config = read_run_config(prior_run, expect="prior", flag="--prior ")
-    vae = config.vae or recorded_input(prior_config.latents, "encoder_run", "--vae",
-                                        str(prior_run))
+    vae = locate_run(config.vae or default_vae(config.prior, prior_config), "vae", "--vae ")
+    if config.data is None and str(config.prior) == SHIPPED:
+        raise UsageError("--data is required with --prior shipped (any motion dataset: the "
+                         "shipped VAE encodes its clip)")
     data = config.data or recorded_input(prior_config.latents, "source_dataset", "--data",
                                           str(prior_run))
     context_frames = config.context_frames or prior_config.model.seq_len
@@ -332,6 +342,7 @@ def sample_stage(config: SampleConfig) -> Path:
     context (``include_context``: the real frames FRAME - C .. FRAME - 1) then
     ``round(seconds / dt)`` generated frames; its report has the plausibility figures of the
     generated frames (`kinematics.plausibility`) and ``context_frames``. Returns the path."""
+    from mocapkit.bundle import data_summary
     from mocapkit.clip import Clip
     from mocapkit.kinematics import motion_arrays, v2020
     from mocapkit.kinematics.motion_arrays import BodyKinematics
@@ -348,7 +359,10 @@ def sample_stage(config: SampleConfig) -> Path:
     latents = prior.config.latents
     if latents and (Path(latents) / "manifest.json").is_file():
         check_encodes(Dataset.open(latents), dataset)
-    check_sample_provenance(prior, vae, dataset, config.prior, config.vae)
+    if data_summary(config.vae) is None:
+        check_sample_provenance(prior, vae, dataset, config.prior, config.vae)
+    else:  # a bundled prior continues a clip of any dataset its VAE encodes
+        check_prior_of_vae(prior, vae, config.prior, config.vae)
     out = Path(config.out)
     check_new_output(out, [dataset.root, Path(config.prior), Path(config.vae)])
 

@@ -25,6 +25,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("mocapkit.highlevel",),
     ("mocapkit.planning",),
     ("mocapkit.runs",),
+    ("mocapkit.bundle",),
     ("mocapkit.plots",),
     ("mocapkit.doctor",),
     ("mocapkit.pipelines",),

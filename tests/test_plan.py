@@ -166,11 +166,12 @@ def test_latent_control_drives_a_goal_task_through_the_low_level(models):
     assert observed["joints_pos"].shape == (2, 56) and reward.shape == (2,)
 
 
-def test_shipped_is_a_clear_error_while_nothing_ships(tmp_path):
+def test_shipped_is_a_clear_error_where_nothing_ships(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOCAPKIT_SHIPPED_HUMANOID", str(tmp_path / "no-bundle"))
     result = runner.invoke(app, ["plan", "--task", "gotosphere", "--prior", "shipped",
                                  "--out", str(tmp_path / "plan")])
     assert result.exit_code == 2
-    assert "no humanoid controller, VAE or prior ships yet" in " ".join(result.output.split())
+    assert "--prior shipped: no humanoid prior ships" in " ".join(result.output.split())
 
 
 @pytest.mark.slow
