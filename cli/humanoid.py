@@ -110,7 +110,35 @@ def _quickstart(out: Path, lowlevel: bool, device: str) -> None:
     outcomes = humanoid.run(config, stages, log=_log)
     _print_dataset(out / "data")
     print_outputs(out, outcomes)
+    _show_shipped_controller(out)
     print_next_steps(out)
+
+
+def _show_shipped_controller(out: Path) -> None:
+    """The shipped controller tracking the bundled DeepMimic walk in physics (OUT/walk, the
+    converted clip, and OUT/shipped-report, `lowlevel-report shipped`); one line when no
+    controller ships."""
+    from mocapkit.pipelines.convert import ConvertConfig, run_convert
+    from mocapkit.pipelines.lowlevel import report_lowlevel
+    from mocapkit.runs import SHIPPED, shipped_root
+    from mocapkit.sources.deepmimic import bundled_clip as bundled_walk
+
+    if not (shipped_root() / "lowlevel" / "config.json").is_file():
+        console.print("shipped controller: none ships yet (docs/lowlevel.md); `mocapkit "
+                      "lowlevel-report RUN` shows a run of your own in physics", highlight=False)
+        return
+    walk, report = out / "walk", out / "shipped-report"
+    if not (walk / "manifest.json").is_file():
+        run_convert(ConvertConfig(sources=[str(bundled_walk())], out=str(walk)))
+    if not (report / "report.json").is_file():
+        report_lowlevel(SHIPPED, walk, report, episodes=1)
+    figures = json.loads((report / "report.json").read_text())["per_clip"]
+    for clip, clip_figures in figures.items():
+        console.print(f"shipped controller on {clip}: {clip_figures['seconds_to_termination']:.1f}"
+                      f" s before the first fall, reward/step "
+                      f"{clip_figures['reward_per_step']:.3f}, MPJPE "
+                      f"{clip_figures['mpjpe_cm']:.1f} cm; filmstrip {report / 'tracking.png'}",
+                      highlight=False)
 
 
 def _print_dataset(data: Path) -> None:

@@ -115,3 +115,19 @@ def test_every_humanoid_command_takes_shipped(bundle, humanoid_models, tmp_path,
                                   str(tmp_path / "samples2"), "--seconds", "0.3", "--from",
                                   f"{clip['id']}:40"])
     assert no_data.exit_code == 2 and "--data is required" in no_data.output
+
+
+@pytest.mark.slow
+def test_the_quickstart_ends_with_the_shipped_controller_on_the_walk(bundle, tmp_path,
+                                                                      monkeypatch, capsys):
+    from mocapkit.cli.humanoid import _show_shipped_controller
+
+    monkeypatch.setenv(SHIPPED_ROOT_VARIABLE, str(bundle[0]))
+    _show_shipped_controller(tmp_path)
+    text = capsys.readouterr().out
+    assert "shipped controller on DM_humanoid3d_walk" in " ".join(text.split())
+    assert str(tmp_path / "shipped-report" / "tracking.png") in "".join(text.split())
+    assert (tmp_path / "shipped-report" / "tracking.png").stat().st_size > 0
+    monkeypatch.setenv(SHIPPED_ROOT_VARIABLE, str(tmp_path / "none"))
+    _show_shipped_controller(tmp_path / "other")
+    assert "none ships yet" in capsys.readouterr().out

@@ -111,5 +111,5 @@ def test_quickstart_end_to_end(tmp_path):
         assert str(picture) in text  # the quickstart prints where its pictures are
         assert_picture(picture)
     for step in ("view the motion in Foxglove", "/mocapkit/transforms", "mocapkit convert",
-                 "what the numbers mean", "validation MPJPE"):
+                 "what the numbers mean", "validation MPJPE", "shipped controller"):
         assert step in text, step
