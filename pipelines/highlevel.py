@@ -33,7 +33,7 @@ from mocapkit.pipelines.lowlevel_report import Episode, view_of, write_motion
 from mocapkit.pipelines.representation import input_path
 from mocapkit.plots.antmaze import plot_maze_paths
 from mocapkit.plots.motion import plot_filmstrip, plot_task_paths
-from mocapkit.runs import load_run
+from mocapkit.runs import SHIPPED, load_run
 from mocapkit.train.distributed import DistContext, resolve_device
 from mocapkit.train.trainer import train
 from mocapkit.workers import Worker, stop, wait_any
@@ -61,8 +61,13 @@ def train_highlevel_stage(config: HighLevelTrainConfig, lowlevel: str | Path | N
                                                          flag="--prior ")
     if prior_run is not None:
         (check_prior_of_lowlevel if humanoid else check_prior_for)(prior_run, low)
-    config = dataclasses.replace(resolve_highlevel_config(config, low), lowlevel=str(low.run),
-                                 prior=None if prior_run is None else str(prior_run.run))
+    def recorded(path: Path, trained: Any) -> str:  # shipped stays shipped: portable
+        return SHIPPED if str(path) == SHIPPED else str(trained.run)
+
+    config = dataclasses.replace(resolve_highlevel_config(config, low),
+                                 lowlevel=recorded(lowlevel_path, low),
+                                 prior=None if prior_run is None else recorded(prior_path,
+                                                                               prior_run))
     record = {provenance.ENCODER_CHECKPOINT: low.checkpoint_sha256,
               provenance.DATA_MANIFEST: low.provenance.get(provenance.DATA_MANIFEST, "")}
     if prior_run is not None:

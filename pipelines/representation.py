@@ -87,10 +87,10 @@ def segment_arrays(dataset: Dataset, segments: Sequence[Segment], feature: str
 
 def input_path(given: str | Path | None, recorded: str | None,
                missing: str | None = None) -> Path | None:
-    """``given`` (resolved), else the ``recorded`` path, else None, or with ``missing`` a
-    UsageError of that message."""
+    """``given`` (resolved; ``shipped`` kept for `load_run`), else the ``recorded`` path, else
+    None, or with ``missing`` a UsageError of that message."""
     if given is not None:
-        return Path(given).resolve()
+        return Path(given) if str(given) == SHIPPED else Path(given).resolve()
     if recorded:
         return Path(recorded)
     if missing is not None:

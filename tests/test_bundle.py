@@ -111,6 +111,13 @@ def test_every_humanoid_command_takes_shipped(bundle, humanoid_models, tmp_path,
                                  str(tmp_path / "samples"), "--seconds", "0.3", "--from",
                                  f"{clip['id']}:40", "--count", "1"])
     assert sample.exit_code == 0, sample.output
+    high = runner.invoke(app, ["train", "highlevel", "--task", "gototargets", "--lowlevel",
+                               "shipped", "--prior", "shipped", "--integration", "options",
+                               "--samples", "10", "--eval-every", "10", "--eval-episodes", "1",
+                               "--max-steps", "5", "--out", str(tmp_path / "high")])
+    assert high.exit_code == 0, high.output
+    saved = json.loads((tmp_path / "high" / "config.json").read_text())
+    assert (saved["lowlevel"], saved["prior"]) == ("shipped", "shipped")  # portable
     no_data = runner.invoke(app, ["sample", "--prior", "shipped", "--out",
                                   str(tmp_path / "samples2"), "--seconds", "0.3", "--from",
                                   f"{clip['id']}:40"])
