@@ -19,6 +19,7 @@ from mocapkit import provenance
 from mocapkit.data.latents import check_encodes, latent_dim, provenance_of_latents
 from mocapkit.envs.references import REFERENCE_ARRAYS
 from mocapkit.errors import ProvenanceError, UsageError
+from mocapkit.models.vae import VAE_FEATURES_KEY
 from mocapkit.outputs import writes
 from mocapkit.pipelines.representation import input_path, open_dataset
 from mocapkit.rl.lowlevel import LowLevelData, LowLevelTrainConfig, fit_lowlevel
@@ -73,18 +74,15 @@ def train_lowlevel_stage(data: str | Path | None, latents: str | Path | None, ou
     return train(fit_lowlevel, config, data, out, resume=resume, ctx=ctx)
 
 
-def encoded_latents(vae: str | Path, policy: Any, dataset: Any) -> list[np.ndarray]:
-    """The latents (T_c, d) float32 of every clip of ``dataset`` by the VAE run ``vae``
-    (``shipped``), which must be the one whose latents ``policy`` was trained on."""
+def encoded_latents(encoder: Any, policy: Any, dataset: Any) -> list[np.ndarray]:
+    """The latents (T_c, d) float32 of every clip of ``dataset`` by the loaded VAE run
+    ``encoder``, which must be the one whose latents ``policy`` was trained on."""
     from mocapkit.models.encoding import encode_features
-    from mocapkit.models.vae import VAE_FEATURES_KEY
-    from mocapkit.runs import load_run
 
-    encoder = load_run(vae, expect="vae", flag="--vae ")
     trained_on = policy.provenance.get(provenance.ENCODER_CHECKPOINT)
     if trained_on != encoder.checkpoint_sha256:
-        raise ProvenanceError(f"--vae {vae}: not the VAE whose latents the controller was "
-                              "trained on")
+        raise ProvenanceError(f"--vae {encoder.run}: not the VAE whose latents the controller "
+                              "was trained on")
     return [np.tanh(encode_features(encoder.model, clip.arrays[VAE_FEATURES_KEY])[0])
             .astype(np.float32) for clip in dataset.iter_clips([VAE_FEATURES_KEY])]
 
@@ -118,6 +116,7 @@ def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
     from mocapkit.fileio import is_occupied
     from mocapkit.outputs import install_staged_dir, make_staging_dir
     from mocapkit.pipelines.lowlevel_report import lowlevel_report
+    from mocapkit.pipelines.representation import check_prior_of_vae
     from mocapkit.runs import SHIPPED, load_run
 
     out = Path(out)
@@ -126,9 +125,11 @@ def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
     policy = load_run(run, expect="lowlevel", flag="RUN ")
     dataset = open_dataset(data, "motion", "--data")
     clips = list(dataset.iter_clips(REFERENCE_ARRAYS, full_precision=True))
-    vae = vae if vae is not None or latents is not None or str(run) != SHIPPED else SHIPPED
+    if vae is None and latents is None and str(run) == SHIPPED:
+        vae = SHIPPED
     if vae is not None:
-        clip_latents = encoded_latents(vae, policy, dataset)
+        encoder = load_run(vae, expect="vae", flag="--vae ")
+        clip_latents = encoded_latents(encoder, policy, dataset)
     else:
         latents_path = latents or policy.config.latents
         if latents_path is None:
@@ -136,9 +137,16 @@ def report_lowlevel(run: str | Path, data: str | Path, out: str | Path, *,
         latent_set = open_dataset(latents_path, "latent", "--latents")
         check_encodes(latent_set, dataset)
         clip_latents = clip_latents_of(latent_set, clips)
+        recorded = latent_set.manifest.provenance.get("encoder_run")
+        encoder = (load_run(recorded, expect="vae") if recorded and Path(recorded).is_dir()
+                   else None)  # for the decoded references, where the VAE is at hand
     prior_run = None if prior is None else load_run(prior, expect="prior", flag="--prior ")
+    if prior_run is not None and encoder is not None:
+        check_prior_of_vae(prior_run, encoder, str(prior), str(vae or "the latents' VAE"))
+    features = None if encoder is None else [
+        clip.arrays[VAE_FEATURES_KEY] for clip in dataset.iter_clips([VAE_FEATURES_KEY])]
     staging = make_staging_dir(out)
-    report = lowlevel_report(policy, clips, clip_latents, staging, prior=prior_run,
-                             episodes_per_clip=episodes, seed=seed)
+    report = lowlevel_report(policy, clips, clip_latents, staging, prior=prior_run, vae=encoder,
+                             features=features, episodes_per_clip=episodes, seed=seed)
     install_staged_dir(staging, out)
     return report

@@ -13,6 +13,11 @@
   against that of the actions they produce (each action less the mean action over all the
   latents drawn, so the shared pose-holding part does not make every pair look alike), in a
   standing state and mid-stride.
+- **Decoded references** (the paper's second and third tracking figures), with the VAE: the
+  same tracking of each clip's motion encoded and decoded by the VAE (``vae_decoded``) and,
+  with a prior too, of the prior's continuations of each clip's first `CONTEXT_FRAMES` frames
+  decoded by the VAE (``prior_sampled``; the paper: 0.78 reward per step), the controller
+  reading the latents that made each reference.
 - The simulated episodes as a `motion` dataset (HDF5 + MCAP: viewable in Foxglove).
 """
 
@@ -39,6 +44,8 @@ FALL_HEIGHT = 0.6
 """Root height (m) below which a random walk counts as a fall and ends."""
 WALK_SECONDS = 10.0
 FILMSTRIP_SECONDS = 6.0
+CONTEXT_FRAMES = 32
+"""Frames of each clip the prior continues for the ``prior_sampled`` references."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,17 +211,57 @@ def write_motion(episodes: Sequence[Episode], out: Path, source: dict[str, Any],
                             source=source, report={}, license="", citation=""))
 
 
+def reference_of(clip_id: str, qpos: np.ndarray, dt: float) -> Clip:
+    """A tracking reference (every motion array) of (T, 63) qpos."""
+    model, _ = v2020.shared_model()
+    return Clip(clip_id, dt, motion_arrays.motion_arrays(qpos, dt, model))
+
+
+def decoded_references(vae, clips: Sequence[Clip], features: Sequence[np.ndarray],
+                       prior=None, seconds: float = 10.0, seed: int = 0
+                       ) -> dict[str, tuple[list[Clip], list[np.ndarray]]]:
+    """Tracking references made by the VAE (``vae_decoded``: each clip encoded and decoded,
+    from its first pose) and, with ``prior``, by the prior (``prior_sampled``: ``seconds``
+    continuing each clip's first `CONTEXT_FRAMES` frames, decoded with the context), each with
+    the latents (T, d) that made it. ``features``: each clip's (T, 66) `vae_features`."""
+    from mocapkit.models.continuation import continue_latents, decode_motion
+    from mocapkit.models.encoding import encode_features
+
+    made: dict[str, tuple[list[Clip], list[np.ndarray]]] = {"vae_decoded": ([], [])}
+    if prior is not None:
+        made["prior_sampled"] = ([], [])
+    for clip, clip_features in zip(clips, features):
+        first = np.concatenate([clip.arrays[k][0] for k in ("position", "quaternion",
+                                                             "joints")])
+        mean, _ = encode_features(vae.model, clip_features)
+        latents = torch.tanh(torch.as_tensor(mean))[None]
+        references = [("vae_decoded", latents)]
+        if prior is not None:
+            context = clip_features[:CONTEXT_FRAMES]
+            steps = int(round(seconds / clip.dt))
+            references.append(("prior_sampled", continue_latents(
+                vae.model, prior.model, context, steps, 1, seed=seed)))
+        for kind, made_latents in references:
+            qpos = decode_motion(vae.model, made_latents, first)[0]
+            made[kind][0].append(reference_of(f"{clip.clip_id}_{kind}", qpos, clip.dt))
+            made[kind][1].append(made_latents[0].cpu().numpy().astype(np.float32))
+    return made
+
+
 def _summary(values: np.ndarray) -> dict[str, float]:
     return {"mean": float(np.mean(values)), "min": float(np.min(values)),
             "max": float(np.max(values))}
 
 
 def lowlevel_report(policy: LowLevelPolicy, clips: Sequence[Clip],
-                    latents: Sequence[np.ndarray], out: str | Path, *, prior=None,
+                    latents: Sequence[np.ndarray], out: str | Path, *, prior=None, vae=None,
+                    features: Sequence[np.ndarray] | None = None,
                     episodes_per_clip: int = 8, seconds: float = 10.0, walks: int = 10,
                     pairs: int = 256, seed: int = 0) -> dict[str, Any]:
     """Write ``out``/report.json, tracking.png (filmstrips), walks.png, controllability.png and
-    the simulated ``motion`` dataset ``out``/motion; returns report.json's content."""
+    the simulated ``motion`` dataset ``out``/motion; returns report.json's content. With the
+    ``vae`` (a loaded run) and each clip's ``features``, also the tracking of decoded
+    references (`decoded_references`, with ``prior`` too)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     env_config = policy.config.eval_env_config()
@@ -246,6 +293,11 @@ def lowlevel_report(policy: LowLevelPolicy, clips: Sequence[Clip],
     write_motion(episodes, out / "motion", {"simulated": True}, {"lowlevel_report": True})
     report = {
         "per_clip": per_clip,
+        "decoded_references": {} if vae is None or features is None else {
+            kind: evaluate_tracking(actor, made, made_latents, env_config, policy.layout,
+                                    episodes_per_clip * len(made), seconds, seed=seed)
+            for kind, (made, made_latents) in decoded_references(
+                vae, clips, features, prior, seconds, seed).items()},
         "random_walks": {kind: {
             "episodes": len(group),
             "fall_rate": float(np.mean([e.qpos[-1, 2] < FALL_HEIGHT for e in group])),

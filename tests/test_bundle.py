@@ -98,6 +98,10 @@ def test_every_humanoid_command_takes_shipped(bundle, humanoid_models, tmp_path,
     assert report.exit_code == 0, report.output
     figures = json.loads((tmp_path / "report" / "report.json").read_text())
     assert figures["per_clip"]
+    decoded = figures["decoded_references"]  # the shipped VAE and prior made references
+    assert set(decoded) == {"vae_decoded", "prior_sampled"}
+    for kind in decoded.values():
+        assert kind["episodes"] >= 1 and 0.0 < kind["reward_per_step"] <= 1.45
     plan = runner.invoke(app, ["plan", "--task", "gotosphere", "--prior", "shipped",
                                "--lowlevel", "shipped", "--out", str(tmp_path / "plan"),
                                "--episodes", "1", "--episode-steps", "8", "--candidates", "4",
@@ -138,3 +142,23 @@ def test_the_quickstart_ends_with_the_shipped_controller_on_the_walk(bundle, tmp
     monkeypatch.setenv(SHIPPED_ROOT_VARIABLE, str(tmp_path / "none"))
     _show_shipped_controller(tmp_path / "other")
     assert "none ships yet" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_decoded_references_start_at_the_clip_and_are_tracking_references(humanoid_models):
+    from mocapkit.envs.references import REFERENCE_ARRAYS
+    from mocapkit.models.vae import VAE_FEATURES_KEY
+    from mocapkit.pipelines.lowlevel_report import decoded_references
+    from mocapkit.shards.dataset import Dataset
+
+    dataset = Dataset.open(humanoid_models / "data")
+    clip = next(dataset.iter_clips([*REFERENCE_ARRAYS, VAE_FEATURES_KEY], full_precision=True))
+    vae, prior = (load_run(humanoid_models / kind) for kind in ("vae", "prior"))
+    made = decoded_references(vae, [clip], [clip.arrays[VAE_FEATURES_KEY]], prior, seconds=1.0)
+    (decoded,), (decoded_latents,) = made["vae_decoded"]
+    assert decoded.num_frames == clip.num_frames == len(decoded_latents)
+    np.testing.assert_allclose(decoded.arrays["position"][0, :2], clip.arrays["position"][0, :2])
+    assert set(REFERENCE_ARRAYS) <= set(decoded.arrays)
+    (sampled,), (sampled_latents,) = made["prior_sampled"]
+    assert sampled.num_frames == len(sampled_latents) == 32 + round(1.0 / clip.dt)
+    assert np.abs(sampled_latents).max() <= 1.0
