@@ -25,7 +25,7 @@ from mocapkit.fileio import atomic_path, write_json_atomic
 
 HERE = Path(__file__).resolve().parent
 BENCHMARKS = ("convert", "shards", "tracking_env", "lowlevel", "antgoal", "train", "generate",
-              "offline", "highlevel", "plan", "tasks", "under_load")
+              "offline", "highlevel", "plan", "tasks", "teacher", "under_load")
 
 
 def cpu_model() -> str:
