@@ -117,6 +117,10 @@ def train_lowlevel(
 
     Example: mocapkit train lowlevel --preset cpu --data data/dm --latents data/dm_latents --out
     runs/lowlevel_cpu
+
+    Example (DAgger from the planning teacher first, resumable per round): mocapkit train
+    lowlevel --preset cpu --data data/dm --latents data/dm_latents --dagger-rounds 40
+    --mppi-rollout-timestep 0.01 --teacher-processes 2 --out runs/lowlevel_dagger
     """
     from mocapkit.errors import UsageError
     from mocapkit.pipelines.lowlevel import train_lowlevel_stage
