@@ -284,7 +284,6 @@ def _save_round(directory: Path, round_index: int, observations: Tensor, labels:
 BC_SHARES = (1.0, 0.5)
 """The reference pretraining's rounds: the share of steps acted by the labels in each."""
 BC_ROLLOUT_STEPS = 100
-BC_ACTION_NOISE = 0.05
 
 
 def pretrain_on_references(learner: TrackingPPOLearner, env: TrackingEnv,
@@ -305,5 +304,5 @@ def pretrain_policy(learner: TrackingPPOLearner, env: TrackingEnv, layout: Obser
     config = DaggerConfig(rounds=len(shares), shares=tuple(shares),
                           rollout_steps=rollout_steps, humanoids=env.num_envs,
                           gradient_steps=steps // len(shares), batch_size=batch_size, lr=lr,
-                          action_noise=BC_ACTION_NOISE, restart_episodes=True)
+                          restart_episodes=True)
     return distil(learner, env, layout, teacher, config, seed)
