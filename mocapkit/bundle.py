@@ -77,8 +77,8 @@ def write_bundle(lowlevel: str | Path, vae: str | Path, prior: str | Path, out: 
                               weights_only=True).get("provenance", {})
         if recorded.get(provenance.ENCODER_CHECKPOINT) != vae_sha:
             raise ProvenanceError(f"{runs[kind]}: not trained on the latents of VAE {vae}")
-    data = Dataset.open(read_json(runs["vae"] / "config.json")["data"])
-    dt = read_json(runs["vae"] / "config.json")["model"]["dt"]
+    vae_config = read_json(runs["vae"] / "config.json")
+    data, dt = Dataset.open(vae_config["data"]), vae_config["model"]["dt"]
     summary = {"manifest_sha256": data.manifest_sha256, "clip_ids": data.clip_ids,
                "max_root_speed": max_root_speed([clip.arrays["qpos"] for clip in
                                                  data.iter_clips(["qpos"], full_precision=True)],

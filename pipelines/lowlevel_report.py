@@ -217,25 +217,23 @@ def reference_of(clip_id: str, qpos: np.ndarray, dt: float) -> Clip:
     return Clip(clip_id, dt, motion_arrays.motion_arrays(qpos, dt, model))
 
 
-def decoded_references(vae, clips: Sequence[Clip], features: Sequence[np.ndarray],
-                       prior=None, seconds: float = 10.0, seed: int = 0
-                       ) -> dict[str, tuple[list[Clip], list[np.ndarray]]]:
-    """Tracking references made by the VAE (``vae_decoded``: each clip encoded and decoded,
-    from its first pose) and, with ``prior``, by the prior (``prior_sampled``: ``seconds``
-    continuing each clip's first `CONTEXT_FRAMES` frames, decoded with the context), each with
-    the latents (T, d) that made it. ``features``: each clip's (T, 66) `vae_features`."""
+def decoded_references(vae, clips: Sequence[Clip], latents: Sequence[np.ndarray],
+                       features: Sequence[np.ndarray], prior=None, seconds: float = 10.0,
+                       seed: int = 0) -> dict[str, tuple[list[Clip], list[np.ndarray]]]:
+    """Tracking references made by the VAE (``vae_decoded``: each clip's ``latents`` (T, d),
+    its encoding by ``vae``, decoded from its first pose) and, with ``prior``, by the prior
+    (``prior_sampled``: ``seconds`` continuing each clip's first `CONTEXT_FRAMES` frames of
+    ``features`` (T, 66) `vae_features`, decoded with the context), each with the latents
+    (T, d) that made it."""
     from mocapkit.models.continuation import continue_latents, decode_motion
-    from mocapkit.models.encoding import encode_features
 
     made: dict[str, tuple[list[Clip], list[np.ndarray]]] = {"vae_decoded": ([], [])}
     if prior is not None:
         made["prior_sampled"] = ([], [])
-    for clip, clip_features in zip(clips, features):
+    for clip, clip_latents, clip_features in zip(clips, latents, features):
         first = np.concatenate([clip.arrays[k][0] for k in ("position", "quaternion",
                                                              "joints")])
-        mean, _ = encode_features(vae.model, clip_features)
-        latents = torch.tanh(torch.as_tensor(mean))[None]
-        references = [("vae_decoded", latents)]
+        references = [("vae_decoded", torch.as_tensor(clip_latents)[None])]
         if prior is not None:
             context = clip_features[:CONTEXT_FRAMES]
             steps = int(round(seconds / clip.dt))
@@ -297,7 +295,7 @@ def lowlevel_report(policy: LowLevelPolicy, clips: Sequence[Clip],
             kind: evaluate_tracking(actor, made, made_latents, env_config, policy.layout,
                                     episodes_per_clip * len(made), seconds, seed=seed)
             for kind, (made, made_latents) in decoded_references(
-                vae, clips, features, prior, seconds, seed).items()},
+                vae, clips, latents, features, prior, seconds, seed).items()},
         "random_walks": {kind: {
             "episodes": len(group),
             "fall_rate": float(np.mean([e.qpos[-1, 2] < FALL_HEIGHT for e in group])),

@@ -154,7 +154,10 @@ def test_decoded_references_start_at_the_clip_and_are_tracking_references(humano
     dataset = Dataset.open(humanoid_models / "data")
     clip = next(dataset.iter_clips([*REFERENCE_ARRAYS, VAE_FEATURES_KEY], full_precision=True))
     vae, prior = (load_run(humanoid_models / kind) for kind in ("vae", "prior"))
-    made = decoded_references(vae, [clip], [clip.arrays[VAE_FEATURES_KEY]], prior, seconds=1.0)
+    latent = Dataset.open(humanoid_models / "latents").read_clip(
+        clip.clip_id, ["latent"]).arrays["latent"]
+    made = decoded_references(vae, [clip], [latent], [clip.arrays[VAE_FEATURES_KEY]], prior,
+                              seconds=1.0)
     (decoded,), (decoded_latents,) = made["vae_decoded"]
     assert decoded.num_frames == clip.num_frames == len(decoded_latents)
     np.testing.assert_allclose(decoded.arrays["position"][0, :2], clip.arrays["position"][0, :2])
