@@ -94,6 +94,9 @@ def train_lowlevel(
                                         "teacher's candidate plans per step (default 64)."),
     mppi_horizon: int = typer.Option(None, "--mppi-horizon", min=1, help="Its plans' length in "
                                      "control steps (default 30)."),
+    mppi_control_weight: float = typer.Option(None, "--mppi-control-weight", min=0.0, help="Its "
+                                              "cost per mean squared control away from the "
+                                              "reference-following ones (0: none)."),
     mppi_rollout_timestep: float = typer.Option(None, "--mppi-rollout-timestep", min=0.0,
                                                 help="Seconds per physics step in its plans "
                                                      "(default: the env's 0.005; 0.01 halves "
@@ -155,7 +158,8 @@ def train_lowlevel(
            "dagger.humanoids": dagger_humanoids, "dagger.rollout_steps": dagger_rollout_steps,
            "dagger.gradient_steps": dagger_gradient_steps,
            "dagger.mppi.candidates": mppi_candidates, "dagger.mppi.horizon": mppi_horizon,
-           "dagger.mppi.rollout_timestep": mppi_rollout_timestep})
+           "dagger.mppi.rollout_timestep": mppi_rollout_timestep,
+           "dagger.mppi.control_weight": mppi_control_weight})
     run_trainer(lambda ctx: train_lowlevel_stage(data, latents, run, config, resume=resumed,
                                                  ctx=ctx), run, config.device)
 

@@ -56,6 +56,8 @@ def main() -> None:
     parser.add_argument("--actuators", default=MPPIConfig.actuators, choices=("legs", "all"))
     parser.add_argument("--rollout-timestep", type=float, default=None,
                         help="s per physics step in the plans (default: the env's 0.005)")
+    parser.add_argument("--control-weight", type=float, default=MPPIConfig.control_weight,
+                        help="cost per mean squared control away from the reference-following ones")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
@@ -63,7 +65,8 @@ def main() -> None:
                                                       full_precision=True))
     env = TrackingEnv([clip], 1, TrackingEnvConfig(latent_dim=32), seed=args.seed)
     config = MPPIConfig(candidates=args.candidates, horizon=args.horizon, sigma=args.sigma,
-                        actuators=args.actuators, rollout_timestep=args.rollout_timestep)
+                        actuators=args.actuators, rollout_timestep=args.rollout_timestep,
+                        control_weight=args.control_weight)
     tracker = MPPITracker(env, config, seed=args.seed)
     results = []
     for start in map(int, args.starts.split(",")):

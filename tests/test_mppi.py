@@ -32,6 +32,25 @@ def test_a_plan_that_falls_costs_more_than_one_that_holds_the_pose():
     assert costs[0] < 0.1 * config.horizon  # holding the pose tracks it within 0.1 a frame
 
 
+def test_the_control_weight_charges_controls_away_from_the_reference_following_ones():
+    """With ``control_weight`` w a plan pays w x its controls' mean squared distance from the
+    reference-following controls, summed over its frames, on top of the tracking costs."""
+    env = _standing()
+    plain, weighted = MPPIConfig(candidates=2, horizon=5), MPPIConfig(candidates=2, horizon=5,
+                                                                      control_weight=2.0)
+    holding = MPPITracker(env, plain).following(0, 0, plain.horizon)
+    shifted = (holding + 0.1).clip(-1.0, 1.0)
+    candidates = np.stack([holding, shifted])
+    costs = {}
+    for config in (plain, weighted):
+        tracker = MPPITracker(env, config)
+        costs[config.control_weight] = tracker.plan_costs(tracker.state_of(0), candidates,
+                                                          tracker.reference(0, 0))
+    extra = costs[2.0] - costs[0.0]
+    assert extra[0] == pytest.approx(0.0, abs=1e-12)
+    assert extra[1] == pytest.approx(2.0 * np.square(shifted - holding).mean(axis=1).sum())
+
+
 def test_same_seed_same_controls():
     first, second, other = (MPPITracker(_standing(), MPPIConfig(candidates=4, horizon=5),
                                         seed=seed) for seed in (3, 3, 4))

@@ -7,9 +7,17 @@ state: the previous plan (shifted by a step) plus noise of std ``sigma`` on the 
 actuators, ramped linearly between two random knots over the horizon. Each plan's cost sums,
 over its frames, the reference's termination error (`rewards.tracking_error`), the squared
 distance of the centre of mass from the reference's and of its velocity from the reference's,
-and ``fail_penalty`` for every frame whose error is past ``fail_error`` (the termination
-threshold). The executed controls are the first step of the candidates' softmin-weighted mean
-(temperature: ``temperature`` x the gap between the median and the best cost).
+``fail_penalty`` for every frame whose error is past ``fail_error`` (the termination
+threshold) and ``control_weight`` x the mean squared distance of its controls from the
+reference-following ones. The executed controls are the first step of the candidates'
+softmin-weighted mean (temperature: ``temperature`` x the gap between the median and the best
+cost).
+
+The control weight makes the labels a function of the state: without it, the many plans that
+track about equally well are told apart by the noise each accepted, which the plan carries on,
+so the same state gets labels 0.02-0.08 apart in mean squared control from one seed to another
+(10 updates from the same start), as far apart as a DAgger student's error on new states; a
+weight of 5 halves that at no cost in tracking (docs/lowlevel.md).
 
 Each humanoid's plans draw their noise from a generator of its own (seeded by the seed and
 its index), so the controls do not depend on ``processes``: with more than one, the humanoids'
@@ -51,6 +59,7 @@ class MPPIConfig:
     com_velocity_weight: float = 0.03  # per (m/s)^2 of centre-of-mass velocity error
     fail_error: float = 0.3  # the termination error past which a frame counts as failed
     fail_penalty: float = 10.0  # added per failed frame
+    control_weight: float = 0.0  # per mean squared control away from the reference-following ones
     actuators: str = "legs"  # legs | all
     rollout_timestep: float | None = None  # s per physics step in the plans (None: the env's)
 
@@ -101,6 +110,9 @@ def rollout_costs(model: mujoco.MjModel, scratch: mujoco.MjData, state: np.ndarr
             costs[k] += (error + config.com_weight * com_error @ com_error
                          + config.com_velocity_weight * velocity_error @ velocity_error
                          + config.fail_penalty * (error > config.fail_error))
+    if config.control_weight:
+        away = candidates - reference["controls"][None]
+        costs += config.control_weight * np.square(away).mean(axis=2).sum(axis=1)
     return costs
 
 
@@ -239,7 +251,8 @@ class MPPITracker:
 
     def reference(self, env_id: int, start: int) -> dict[str, np.ndarray]:
         """The reference over the plan's frames start + 1 ... start + horizon: joints (H, 56),
-        body_positions (H, 93), center_of_mass (H, 3) and its velocity (H, 3) m/s."""
+        body_positions (H, 93), center_of_mass (H, 3) and its velocity (H, 3) m/s, and the
+        controls (H, 56) that aim at its poses (`following`)."""
         refs, clip = self.env.references, self.env.clip_index[env_id]
         frames = np.clip(start + np.arange(self.config.horizon + 1), 0, refs.last_step[clip])
         rows = refs.rows(np.full(len(frames), clip), frames)
@@ -247,4 +260,5 @@ class MPPITracker:
         return {"joints": refs.get("joints", rows[1:]),
                 "body_positions": refs.get("body_positions", rows[1:]),
                 "center_of_mass": com[1:],
-                "center_of_mass_velocity": np.diff(com, axis=0) / self.env.control_timestep}
+                "center_of_mass_velocity": np.diff(com, axis=0) / self.env.control_timestep,
+                "controls": self.following(env_id, start, self.config.horizon)}
