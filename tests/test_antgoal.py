@@ -188,7 +188,7 @@ def test_flipped_ants_terminate_and_episodes_truncate():
     flipped = env.ants.qpos.copy()
     flipped[0, 3:7] = [0.0, 1.0, 0.0, 0.0]  # upside down (180 deg about x)
     flipped[0, 2] = 0.3
-    env.ants.set_qpos_qvel(np.arange(2), flipped, np.zeros((2, 14)))
+    env.ants.place(np.arange(2), flipped, np.zeros((2, 14)))
     assert torso_up_z(env.ants.qpos[0]) == pytest.approx(-1.0)
     before = np.linalg.norm(env.goals - env.ants.xy, axis=-1)
     obs, reward, terminated, truncated, info = env.step(np.zeros((2, 8)))

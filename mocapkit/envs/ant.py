@@ -59,8 +59,9 @@ def observations_of(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
 
 
 class AntBatch:
-    """N ants on a floor. ``qpos`` (N, 15) and ``qvel`` (N, 14) float64 are refreshed by every
-    `reset`, `step` and `set_state`; ``control_timestep`` is 0.05 s."""
+    """N ants on a floor (a `vector.PhysicsBatch`). ``qpos`` (N, 15) and ``qvel`` (N, 14)
+    float64 are refreshed by every `reset`, `place`, `step` and `set_state`;
+    ``control_timestep`` is 0.05 s."""
 
     def __init__(self, num_envs: int):
         self.model = load_ant_model()
@@ -78,9 +79,9 @@ class AntBatch:
         qpos = np.tile(self.init_qpos, (len(env_ids), 1))
         if xy is not None:
             qpos[:, :2] = xy
-        self.set_qpos_qvel(env_ids, qpos, np.zeros((len(env_ids), self.model.nv)))
+        self.place(env_ids, qpos, np.zeros((len(env_ids), self.model.nv)))
 
-    def set_qpos_qvel(self, env_ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
+    def place(self, env_ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """gymnasium's reset of ants ``env_ids`` (K,) to qpos (K, 15), qvel (K, 14):
         ``mj_resetData``, set, ``mj_forward``."""
         reset_datas(self.model, self.datas, env_ids, qpos, qvel, self._warnings)

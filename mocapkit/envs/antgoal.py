@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocapkit.envs.ant import ACTION_SIZE, OBSERVATION_SIZE, AntBatch
+from mocapkit.envs.vector import VectorStep
 
 GOAL_OBSERVATION_SIZE = OBSERVATION_SIZE + 2
 """27-d AntMaze observation + 2-d goal vector."""
@@ -86,11 +87,13 @@ class AntGoalEnv:
 
     action_size = ACTION_SIZE
     observation_size = GOAL_OBSERVATION_SIZE
+    resets_ended = True  # `step` starts the next episode of those it ends (`vector.VectorEnv`)
 
     def __init__(self, num_envs: int, config: AntGoalConfig | None = None, seed: int = 0):
         self.config = config or AntGoalConfig()
         self.num_envs = num_envs
         self.ants = AntBatch(num_envs)
+        self.control_timestep = self.ants.control_timestep
         self._rng = np.random.default_rng(seed)
         self.goals = np.zeros((num_envs, 2))
         self.steps = np.zeros(num_envs, dtype=np.int64)
@@ -101,9 +104,10 @@ class AntGoalEnv:
         """(N, 29) float64: the AntMaze observation and the goal vector."""
         return np.concatenate([self.ants.observations(), self.goals - self.ants.xy], axis=-1)
 
-    def reset(self) -> np.ndarray:
-        """Start every episode; returns the (N, 29) observations."""
-        self._start(np.arange(self.num_envs))
+    def reset(self, env_ids: np.ndarray | None = None) -> np.ndarray:
+        """Start the episodes of ants ``env_ids`` (default all); every ant's (N, 29)
+        observations."""
+        self._start(np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids))
         return self.observations()
 
     def _start(self, env_ids: np.ndarray) -> None:
@@ -114,13 +118,12 @@ class AntGoalEnv:
         self.episode_return[env_ids] = 0.0
         self.goals_reached[env_ids] = 0
 
-    def step(self, actions: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-        """Actions (N, 8) -> (observations (N, 29), reward (N,), terminated (N,) bool,
-        truncated (N,) bool, info). Info: ``reached`` (N,) bool (a goal reached this step),
-        ``final_observation`` (N, 29) (rows of ended episodes meaningful), and for the
-        episodes that ended this step ``episode_return``, ``episode_length`` and
-        ``episode_goals`` (goals reached) (N,)."""
+    def step(self, actions: np.ndarray) -> VectorStep:
+        """Actions (N, 8) -> `vector.VectorStep` (observations (N, 29), reward (N,),
+        terminated (N,) bool, truncated (N,) bool, info). Info: ``reached`` (N,) bool (a goal
+        reached this step), ``final_observation`` (N, 29) (rows of ended episodes
+        meaningful), and for the episodes that ended this step ``episode_return``,
+        ``episode_length`` and ``episode_goals`` (goals reached) (N,)."""
         config, ants = self.config, self.ants
         before = np.linalg.norm(self.goals - ants.xy, axis=-1)
         diverged = ants.step(actions)
@@ -148,8 +151,8 @@ class AntGoalEnv:
                 "episode_length": self.steps.copy(), "episode_goals": self.goals_reached.copy()}
         if ended.any():
             self._start(np.flatnonzero(ended))
-            return self.observations(), reward, terminated, truncated, info
-        return final, reward, terminated, truncated, info
+            return VectorStep(self.observations(), reward, terminated, truncated, info)
+        return VectorStep(final, reward, terminated, truncated, info)
 
     # -- checkpointing -----------------------------------------------------------------------------
     def get_state(self) -> dict:

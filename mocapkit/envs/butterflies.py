@@ -23,6 +23,7 @@ import numpy as np
 from mocapkit.envs import task_scene
 from mocapkit.envs.humanoid_task import HumanoidTaskEnv
 from mocapkit.envs.physics import ContactWatch
+from mocapkit.envs.vector import VectorStep
 from mocapkit.kinematics import v2020
 
 BUTTERFLIES = 10
@@ -77,6 +78,7 @@ class ButterfliesEnv(HumanoidTaskEnv):
     `goal_tasks.GoalTaskEnv`; info has ``caught`` (N,) spheres caught so far and ``fallen``."""
 
     task_observation = "butterflies"
+    state_fields = HumanoidTaskEnv.state_fields + ("positions", "caught")
 
     def __init__(self, num_envs: int, seed: int = 0, episode_steps: int = EPISODE_STEPS,
                  start_noise: bool = True):
@@ -91,13 +93,13 @@ class ButterfliesEnv(HumanoidTaskEnv):
         self.caught = np.zeros((num_envs, BUTTERFLIES), dtype=bool)
 
     def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
+        ids = self._ids(env_ids)
         low = np.array([-AREA, -AREA, HEIGHT[0]])
         high = np.array([AREA, AREA, HEIGHT[1]])
         for env in ids:
             self.positions[env] = self._rng.uniform(low, high, size=(BUTTERFLIES, 3))
             self._show(env, np.ones(BUTTERFLIES, dtype=bool))
-        super().reset(ids)
+        self.start(ids)
         self.caught[ids] = False
         return self.observe()
 
@@ -115,6 +117,10 @@ class ButterfliesEnv(HumanoidTaskEnv):
         model.geom_conaffinity[self._spheres] = np.where(shown, 2, 0)
         model.geom_rgba[self._spheres, 3] = np.where(shown, 1.0, 0.0)
 
+    def _restore_scene(self, state: dict) -> None:
+        for env in range(self.num_envs):
+            self._show(env, ~self.caught[env])
+
     def observe(self) -> dict[str, np.ndarray]:
         out = self.lowlevel_observations(np.zeros((self.num_envs, 2)))
         state = self.physics.state
@@ -124,8 +130,8 @@ class ButterfliesEnv(HumanoidTaskEnv):
         out[self.task_observation] = view_grid(relative, ~self.caught)
         return out
 
-    def step(self, actions: np.ndarray):
-        diverged = super().step(actions)
+    def step(self, actions: np.ndarray) -> VectorStep:
+        diverged = self.advance(actions)
         new = self.physics.touched & ~self.caught
         reward = new.sum(axis=1).astype(np.float64)
         self.caught |= new
@@ -134,4 +140,4 @@ class ButterfliesEnv(HumanoidTaskEnv):
         terminated = diverged
         truncated = (self.episode_step >= self.episode_steps) & ~terminated
         info = {"caught": self.caught.sum(axis=1), "fallen": self.fallen, "diverged": diverged}
-        return self.observe(), reward, terminated, truncated, info
+        return VectorStep(self.observe(), reward, terminated, truncated, info)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from mocapkit.envs.humanoid_task import HumanoidTaskEnv
+from mocapkit.envs.vector import VectorStep
 
 EPISODE_STEPS = 1000
 
@@ -33,20 +34,13 @@ class DirectedLocomotionEnv(HumanoidTaskEnv):
         heading = np.radians(self.angle)
         self.direction = np.array([np.sin(heading), np.cos(heading), 0.0])
 
-    def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        super().reset(env_ids)
-        return self.observe()
-
-    def observe(self) -> dict[str, np.ndarray]:
-        return self.lowlevel_observations(np.zeros((self.num_envs, 2)))
-
-    def step(self, actions: np.ndarray):
+    def step(self, actions: np.ndarray) -> VectorStep:
         before = self.lower_neck.copy()
-        diverged = super().step(actions)
+        diverged = self.advance(actions)
         displacement = self.lower_neck - before
         along = np.einsum("i,nij->nj", self.direction, self.torso_xmat)
         reward = np.einsum("nj,nj->n", along, displacement)
         terminated = diverged
         truncated = (self.episode_step >= self.episode_steps) & ~terminated
         info = {"displacement": displacement, "fallen": self.fallen, "diverged": diverged}
-        return self.observe(), reward, terminated, truncated, info
+        return VectorStep(self.observe(), reward, terminated, truncated, info)

@@ -21,6 +21,7 @@ import numpy as np
 
 from mocapkit.envs import task_scene
 from mocapkit.envs.physics import ContactWatch
+from mocapkit.envs.vector import VectorStep
 
 PLATFORMS = 50
 GAP_LENGTH = (0.26, 0.91)  # m (bisk's U(0.2, 0.7) x 1.3)
@@ -54,6 +55,7 @@ class GapsEnv(task_scene.BoxTerrainEnv):
     ``fallen`` (N,) bool."""
 
     task_observation = "next_gap_platform"
+    state_fields = task_scene.BoxTerrainEnv.state_fields + ("reached",)
 
     def __init__(self, num_envs: int, seed: int = 0, episode_steps: int = EPISODE_STEPS,
                  start_noise: bool = True):
@@ -67,14 +69,14 @@ class GapsEnv(task_scene.BoxTerrainEnv):
         self.reached = np.zeros(num_envs, np.int64)
 
     def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
+        ids = self._ids(env_ids)
         for env in ids:
             gaps = self._rng.uniform(*GAP_LENGTH, size=PLATFORMS)
             platforms = self._rng.uniform(*PLATFORM_LENGTH, size=PLATFORMS)
             ends = FIRST_GAP_X + np.cumsum(gaps + platforms)  # of the platforms
             self.set_boxes(env, np.concatenate([ends - platforms - gaps, ends - platforms]),
                            np.concatenate([ends - platforms, ends]))
-        super().reset(ids)
+        self.start(ids)
         self.reached[ids] = 0
         return self.observe()
 
@@ -112,8 +114,8 @@ class GapsEnv(task_scene.BoxTerrainEnv):
             np.float32)
         return out
 
-    def step(self, actions: np.ndarray):
-        diverged = super().step(actions)
+    def step(self, actions: np.ndarray) -> VectorStep:
+        diverged = self.advance(actions)
         passed = self._ahead(self.platform_starts)
         reward = (passed > self.reached).astype(np.float64)
         self.reached = np.maximum(self.reached, passed)
@@ -125,4 +127,4 @@ class GapsEnv(task_scene.BoxTerrainEnv):
         truncated = (self.episode_step >= self.episode_steps) & ~terminated
         info = {"reached": self.reached.copy(), "touched_gap": touched_gap, "fallen": fallen,
                 "diverged": diverged}
-        return self.observe(), reward, terminated, truncated, info
+        return VectorStep(self.observe(), reward, terminated, truncated, info)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocapkit.envs.humanoid_task import HumanoidTaskEnv
+from mocapkit.envs.vector import VectorStep
 from mocapkit.errors import UsageError
 
 EPISODE_STEPS = 1000
@@ -67,6 +68,7 @@ class GoalTaskEnv(HumanoidTaskEnv):
     any switch. Finished humanoids are not reset: call `reset` with their ids."""
 
     task_observation = "targets"
+    state_fields = HumanoidTaskEnv.state_fields + ("goals", "reached_count")
 
     def __init__(self, task: GoalTask, num_envs: int, seed: int = 0,
                  episode_steps: int = EPISODE_STEPS, start_noise: bool = True):
@@ -76,8 +78,8 @@ class GoalTaskEnv(HumanoidTaskEnv):
         self.reached_count = np.zeros(num_envs, np.int64)
 
     def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
-        super().reset(ids)
+        ids = self._ids(env_ids)
+        self.start(ids)
         view = self.task.goals_in_view
         self.goals[ids] = draw_goals(self.task, self._rng, len(ids) * view).reshape(-1, view, 2)
         self.reached_count[ids] = 0
@@ -102,8 +104,8 @@ class GoalTaskEnv(HumanoidTaskEnv):
         return np.einsum("ngi,nij->ngj", offsets, self.torso_xmat).reshape(
             self.num_envs, -1).astype(np.float32)
 
-    def step(self, actions: np.ndarray):  # type: ignore[override]
-        diverged = super().step(actions)
+    def step(self, actions: np.ndarray) -> VectorStep:
+        diverged = self.advance(actions)
         distance = np.linalg.norm(self.goals[:, 0] - self.lower_neck[:, :2], axis=-1)
         reached = distance < self.task.tolerance
         reward = reached.astype(np.float64)
@@ -115,4 +117,4 @@ class GoalTaskEnv(HumanoidTaskEnv):
             self.goals[switch, -1] = draw_goals(self.task, self._rng, len(switch))
         truncated = (self.episode_step >= self.episode_steps) & ~terminated
         info = {"reached": reached, "distance": distance, "diverged": diverged}
-        return self.observe(), reward, terminated, truncated, info
+        return VectorStep(self.observe(), reward, terminated, truncated, info)

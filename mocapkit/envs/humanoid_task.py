@@ -17,24 +17,30 @@ transfer tasks (`bipedal-skills` 2.0 facts; no code of it is used).
   (`terrain_height`; 0 on the floor), so that the top of a flight of stairs reads like flat
   ground (bisk's "relz" features).
 - A task with its own geometry passes one model per humanoid (`task_scene`).
+- A `vector.VectorEnv` that never resets on its own (``resets_ended`` False): `reset` the
+  humanoids whose episodes ended. This class is the task with no reward and no end but a
+  divergence; the transfer tasks subclass it, their ``step`` starting with `advance` (the
+  physics step alone) and their state listed in ``state_fields`` for `get_state`.
 
 Example::
 
     env = HumanoidTaskEnv(num_envs=4, seed=0)
-    env.reset()
-    observations = env.lowlevel_observations(np.zeros((4, 2)))
-    env.step(lowlevel.act(observations, latents).numpy())
+    observations = env.reset()
+    observations, reward, terminated, truncated, info = env.step(
+        lowlevel.act(observations, latents).numpy())
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
 from mocapkit.envs import observations as obs_lib
 from mocapkit.envs.physics import HumanoidBatch
+from mocapkit.envs.vector import VectorStep
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 
@@ -65,6 +71,9 @@ class HumanoidTaskEnv:
     control_timestep = v2020.CONTROL_TIMESTEP
     action_size = v2020.NU
     task_observation = ""  # the name of a task's own observation (set by each task)
+    resets_ended = False  # the caller resets the humanoids whose episodes ended
+    state_fields: ClassVar[tuple[str, ...]] = ("episode_step",)
+    """The (N, ...) arrays besides the physics that `get_state` keeps (each task adds its own)."""
 
     def __init__(self, num_envs: int, seed: int = 0, start_noise: bool = True,
                  models: Sequence[mujoco.MjModel] | None = None):
@@ -83,9 +92,18 @@ class HumanoidTaskEnv:
         """Restart the random stream of start noise and task instances from ``seed``."""
         self._rng = np.random.default_rng(seed)
 
-    def reset(self, env_ids: np.ndarray | None = None) -> None:
-        """Start humanoids ``env_ids`` (default all) standing, with the start noise."""
-        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
+    def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Start humanoids ``env_ids`` (default all) standing, with the start noise; every
+        humanoid's observations (`observe`)."""
+        self.start(self._ids(env_ids))
+        return self.observe()
+
+    def _ids(self, env_ids: np.ndarray | None) -> np.ndarray:
+        """``env_ids`` as an array, every humanoid's for None."""
+        return np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
+
+    def start(self, ids: np.ndarray) -> None:
+        """Place humanoids ``ids`` standing, with the start noise (what `reset` begins with)."""
         qpos = np.repeat(standing_qpos()[None], len(ids), axis=0)
         qvel = np.zeros((len(ids), v2020.NV))
         if self.start_noise:
@@ -98,17 +116,53 @@ class HumanoidTaskEnv:
     def place(self, env_ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Set humanoids ``env_ids`` (K,) to qpos (K, 63) and qvel (K, 62) (a start, or a
         state to test from); tasks with terrain also make the boxes near them collide."""
-        self.physics.set_states(np.asarray(env_ids), qpos, qvel)
+        self.physics.place(np.asarray(env_ids), qpos, qvel)
 
-    def step(self, actions: np.ndarray) -> np.ndarray:
-        """Apply (N, 56) low-level actions in [-1, 1] for one control step; returns (N,) bool,
-        MuJoCo reported a divergence."""
+    def advance(self, actions: np.ndarray) -> np.ndarray:
+        """Apply (N, 56) low-level actions in [-1, 1] for one control step, the physics alone;
+        returns (N,) bool, MuJoCo reported a divergence."""
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape != (self.num_envs, self.action_size):
             raise UsageError(f"actions must be ({self.num_envs}, {self.action_size}), "
                              f"got {actions.shape}")
         self.episode_step += 1
         return self.physics.step(actions.clip(-1.0, 1.0), SUBSTEPS)
+
+    def step(self, actions: np.ndarray) -> VectorStep:
+        """`advance`, then the observations; no reward, and only a divergence ends an
+        episode (info: ``diverged`` (N,) bool)."""
+        diverged = self.advance(actions)
+        return VectorStep(self.observe(), np.zeros(self.num_envs), diverged,
+                          np.zeros(self.num_envs, dtype=bool), {"diverged": diverged})
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """The observations (name -> (N, size) float32): the low level's with a zero XY
+        offset, and the task's own (``task_observation``)."""
+        return self.lowlevel_observations(np.zeros((self.num_envs, 2)))
+
+    # ----------------------------------------------------------------------------- state
+    def get_state(self) -> dict:
+        """Everything that decides the future given the actions: the simulation states, the
+        random generator, the ``state_fields`` and the scene (`_scene_state`)."""
+        return {"physics": self.physics.get_state(), "rng": self._rng.bit_generator.state,
+                **{name: getattr(self, name).copy() for name in self.state_fields},
+                **self._scene_state()}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a `get_state` of a task with the same ``num_envs``: the same actions then
+        give the same numbers as the saved task would have."""
+        for name in self.state_fields:
+            getattr(self, name)[...] = np.asarray(state[name])
+        self._rng.bit_generator.state = state["rng"]
+        self._restore_scene(state)
+        self.physics.set_state(np.asarray(state["physics"]))
+
+    def _scene_state(self) -> dict:
+        """What of the humanoids' models a task changes during episodes (none here)."""
+        return {}
+
+    def _restore_scene(self, state: dict) -> None:
+        """Lay the models out as `get_state` saw them (the ``state_fields`` already restored)."""
 
     # ----------------------------------------------------------------------------- reading
     @property

@@ -132,15 +132,15 @@ class ContactWatch:
 
 
 class HumanoidBatch:
-    """N V2020 humanoids on a floor; ``state`` (`PhysicsState`) is refreshed by every
-    `set_states` and `step`.
+    """N V2020 humanoids on a floor (a `vector.PhysicsBatch`); ``state`` (`PhysicsState`) is
+    refreshed by every `place`, `step` and `set_state`.
 
     ``models`` (N models of one layout, e.g. `task_scene` models whose boxes each humanoid has
     in its own place) replaces the one shared floor model; ``model`` is then the first, for
     the layout (`index`, `sensors`)."""
 
     def __init__(self, num_envs: int, physics_timestep: float = v2020.PHYSICS_TIMESTEP,
-                 models: Sequence[mujoco.MjModel] | None = None):
+                 models: Sequence[mujoco.MjModel] | None = None, substeps: int | None = None):
         if models is None:
             models = (v2020.load_model(physics_timestep),) * num_envs
         if len(models) != num_envs:
@@ -157,8 +157,10 @@ class HumanoidBatch:
         self._walker_frame = int(self.model.body_parentid[self.index.root_body])
         self.state = PhysicsState.zeros(self.model, num_envs)
         self._warnings = np.zeros(num_envs, dtype=np.int64)
+        self.substeps = substeps or max(1, int(round(v2020.CONTROL_TIMESTEP
+                                                     / self.model.opt.timestep)))
 
-    def set_states(self, env_ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
+    def place(self, env_ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Reset humanoids ``env_ids`` (K,) to qpos (K, 63) / qvel (K, 62), then `read` them."""
         flags = self.model.opt.disableflags
         for model in self._distinct_models:
@@ -170,11 +172,12 @@ class HumanoidBatch:
                 model.opt.disableflags = flags
         self.read(env_ids)
 
-    def step(self, controls: np.ndarray, substeps: int,
+    def step(self, controls: np.ndarray, substeps: int | None = None,
              acceleration_at_new_state: bool = True) -> np.ndarray:
-        """Apply controls (N, 56) in [-1, 1] (actuator order) for ``substeps`` physics steps on
-        every humanoid, then `read`. Returns (N,) bool: MuJoCo raised a warning (divergence,
-        e.g. a bad acceleration after which it resets the data itself).
+        """Apply controls (N, 56) in [-1, 1] (actuator order) for ``substeps`` physics steps
+        (default ``self.substeps``: a 0.03 s control step) on every humanoid, then `read`.
+        Returns (N,) bool: MuJoCo raised a warning (divergence, e.g. a bad acceleration after
+        which it resets the data itself).
 
         ``acceleration_at_new_state`` ends with ``mj_forward`` instead of the last
         ``mj_step1``, so the acceleration sensors (accelerometer, touch, torque) are those of
@@ -185,6 +188,7 @@ class HumanoidBatch:
 
         With a `watch`, `touched` gets the step's contacts (`ContactWatch`)."""
         step1, step2, forward = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_forward
+        substeps = substeps or self.substeps
         last = forward if acceleration_at_new_state else step1
         diverged = np.zeros(self.num_envs, dtype=bool)
         watch = self.watch

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from mocapkit.envs import task_scene
+from mocapkit.envs.vector import VectorStep
 
 FLIGHTS = 10
 STEPS_PER_FLIGHT = 10
@@ -77,6 +78,7 @@ class StairsEnv(task_scene.BoxTerrainEnv):
     `goal_tasks.GoalTaskEnv`; info has ``cleared`` (N,) steps cleared and ``fallen`` (N,)."""
 
     task_observation = "next_steps"
+    state_fields = task_scene.BoxTerrainEnv.state_fields + ("cleared",)
 
     def __init__(self, num_envs: int, seed: int = 0, episode_steps: int = EPISODE_STEPS,
                  start_noise: bool = True):
@@ -95,13 +97,13 @@ class StairsEnv(task_scene.BoxTerrainEnv):
         return 0.5 * (self.box_starts + self.box_ends)[:, :NUM_STEPS]
 
     def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids)
+        ids = self._ids(env_ids)
         for env in ids:
             starts, ends, landing_starts, landing_ends = layout(
                 self._rng.uniform(*STEP_LENGTH, size=NUM_STEPS))
             self.set_boxes(env, np.concatenate([starts, landing_starts]),
                            np.concatenate([ends, landing_ends]))
-        super().reset(ids)
+        self.start(ids)
         self.cleared[ids] = 0
         return self.observe()
 
@@ -129,12 +131,12 @@ class StairsEnv(task_scene.BoxTerrainEnv):
         out[self.task_observation] = np.stack([first, second, not_cleared], 1).astype(np.float32)
         return out
 
-    def step(self, actions: np.ndarray):
-        diverged = super().step(actions)
+    def step(self, actions: np.ndarray) -> VectorStep:
+        diverged = self.advance(actions)
         passed = self._next_step()
         reward = (passed > self.cleared).astype(np.float64)
         self.cleared = np.maximum(self.cleared, passed)
         terminated = diverged
         truncated = (self.episode_step >= self.episode_steps) & ~terminated
         info = {"cleared": self.cleared.copy(), "fallen": self.fallen, "diverged": diverged}
-        return self.observe(), reward, terminated, truncated, info
+        return VectorStep(self.observe(), reward, terminated, truncated, info)

@@ -108,6 +108,8 @@ class BoxTerrainEnv(HumanoidTaskEnv):
     copy of ``model``, and only the boxes near a humanoid collide (`collide_near`, updated
     before every step and placement). ``box_starts`` / ``box_ends`` (N, K) m hold the layout."""
 
+    state_fields = HumanoidTaskEnv.state_fields + ("box_starts", "box_ends")
+
     def __init__(self, num_envs: int, seed: int, start_noise: bool, model: mujoco.MjModel,
                  box_geoms: np.ndarray):
         super().__init__(num_envs, seed, start_noise, copies(model, num_envs))
@@ -129,6 +131,16 @@ class BoxTerrainEnv(HumanoidTaskEnv):
         self._collide_near(env_ids, qpos[:, 0])
         super().place(env_ids, qpos, qvel)
 
-    def step(self, actions: np.ndarray) -> np.ndarray:
+    def advance(self, actions: np.ndarray) -> np.ndarray:
         self._collide_near(range(self.num_envs), self.qpos[:, 0])
-        return super().step(actions)
+        return super().advance(actions)
+
+    def _scene_state(self) -> dict:
+        return {"box_collide": np.stack([model.geom_contype[self.box_geoms]
+                                         for model in self.physics.models])}
+
+    def _restore_scene(self, state: dict) -> None:
+        for env, model in enumerate(self.physics.models):
+            set_boxes_along_x(model, self.box_geoms, self.box_starts[env], self.box_ends[env])
+            model.geom_contype[self.box_geoms] = state["box_collide"][env]
+            model.geom_conaffinity[self.box_geoms] = state["box_collide"][env]

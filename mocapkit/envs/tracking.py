@@ -39,6 +39,7 @@ from mocapkit.envs.assist import root_assist_wrench
 from mocapkit.envs.physics import HumanoidBatch, PhysicsState, joint_targets_to_controls
 from mocapkit.envs.references import ReferenceClips
 from mocapkit.envs.rewards import REWARD_TERMS, comic_reward_terms, tracking_error
+from mocapkit.envs.vector import VectorStep
 from mocapkit.errors import UsageError
 from mocapkit.kinematics import v2020
 
@@ -129,6 +130,7 @@ class TrackingEnv:
 
     reward_terms: tuple[str, ...] = REWARD_TERMS
     action_size: int = v2020.NU
+    resets_ended = True  # `step` starts the next episode of those it ends (`vector.VectorEnv`)
 
     def __init__(self, clips: Sequence[Clip], num_envs: int, config: TrackingEnvConfig,
                  latents: Sequence[np.ndarray] | None = None, seed: int = 0,
@@ -185,10 +187,15 @@ class TrackingEnv:
         return value_observation_names(self.config)
 
     # ----------------------------------------------------------------------------- resets
-    def reset(self) -> dict[str, np.ndarray]:
-        """Start an episode on every humanoid at a random reference state; observations."""
-        clip_index, start = self._sample_starts(self.num_envs)
-        return self.reset_at(clip_index, start)
+    def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Start an episode on humanoids ``env_ids`` (default every one) at a random
+        reference state; every humanoid's observations."""
+        if env_ids is None:
+            clip_index, start = self._sample_starts(self.num_envs)
+            return self.reset_at(clip_index, start)
+        env_ids = np.asarray(env_ids, dtype=np.int64)
+        self._start_episodes(env_ids, *self._sample_starts(len(env_ids)))
+        return self._observe(self.physics.state)
 
     def reset_at(self, clip_index: np.ndarray, start_step: np.ndarray) -> dict[str, np.ndarray]:
         """Start every humanoid's episode at frame ``start_step`` (N,) of clip ``clip_index``
@@ -215,7 +222,7 @@ class TrackingEnv:
                                refs.get("joints", rows)], axis=-1)
         qvel = np.concatenate([refs.get("velocity", rows), refs.get("angular_velocity", rows),
                                refs.get("joints_velocity", rows)], axis=-1)
-        self.physics.set_states(env_ids, qpos, qvel)
+        self.physics.place(env_ids, qpos, qvel)
         self.clip_index[env_ids] = clip_index
         self.time_step[env_ids] = start_step
         self.episode_step[env_ids] = 0
@@ -249,9 +256,8 @@ class TrackingEnv:
         self._assisted = True  # the restored applied forces are re-set at the next step
 
     # ----------------------------------------------------------------------------- stepping
-    def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
-                                                 np.ndarray, dict]:
-        """Advance all humanoids by one control step.
+    def step(self, actions: np.ndarray) -> VectorStep:
+        """Advance all humanoids by one control step (a `vector.VectorStep`).
 
         Args:
           actions: (N, 56) in [-1, 1], actuator (alphabetical) order like the V2020 walker's
@@ -324,7 +330,7 @@ class TrackingEnv:
             obs = {name: value.copy() for name, value in final_observation.items()}
             for name, value in fresh.items():
                 obs[name][finished] = value
-        return obs, reward, terminated, truncated, info
+        return VectorStep(obs, reward, terminated, truncated, info)
 
     def _apply_assist(self) -> None:
         """Set (or clear) the root wrench of the balance curriculum (`assist`) for this step:

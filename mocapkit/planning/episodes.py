@@ -80,7 +80,7 @@ def run_episode(planner: LatentPlanner, task: GoalTask, steps: int, seed: int,
             offset = env.xy_offset_to(plan.xy_for(since)[None])
             latent = torch.as_tensor(plan.latent_for(since, latent_offset))[None]
             action = lowlevel.act(env.lowlevel_observations(offset), latent)
-            env.step(action.cpu().numpy())
+            env.advance(action.cpu().numpy())
             qpos, neck = env.qpos[0].copy(), env.lower_neck[0].copy()
         else:
             qpos = plan.qpos_for(since + 1).copy()
