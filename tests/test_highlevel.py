@@ -121,6 +121,25 @@ def fill(replay: ReplayBuffer, episodes: list[int], latent_dim: int = 1, env: in
     return values
 
 
+def test_a_highlevel_config_has_only_its_own_settings_and_reads_old_runs_the_same():
+    """The high level's config no longer carries the optimizer-step trainer's settings; a
+    config.json written while it did (they are in it) still reads, and keys (pipeline stages,
+    resume checks) as it did."""
+    from mocapkit.highlevel.config import HighLevelTrainConfig
+    from mocapkit.train.config import TrainConfig, config_from_dict, config_to_dict, key_dict
+
+    config = highlevel_config("antmaze-medium", "cpu", "options", samples=200_000)
+    names = {f.name for f in dataclasses.fields(config)}
+    assert not names & {"steps", "warmup_steps", "checkpoint_every", "val_clips", "grad_clip"}
+    assert not isinstance(config, TrainConfig)
+    old = {**config_to_dict(config), "steps": config.planned_updates(), "warmup_steps": 0,
+           "lr_schedule": "constant", "lr_final_fraction": 0.1, "grad_clip": None,
+           "val_clips": None, "checkpoint_every": 1000, "num_workers": 0}
+    assert config_from_dict(old, HighLevelTrainConfig) == config
+    assert json.dumps(key_dict(config), sort_keys=True) == json.dumps(old, sort_keys=True)
+    assert config.planned_updates() == (200_000 // 50 - 5_000 // 50) * 8
+
+
 def test_replay_stores_each_observation_once_and_links_the_steps():
     replay = ReplayBuffer(capacity=100, observation_dim=1, latent_dim=1, envs=1)
     values = fill(replay, [3, 2])  # rows: 0 1 2 3(final) | 103 104 105(final)

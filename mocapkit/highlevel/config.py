@@ -1,4 +1,4 @@
-"""`train highlevel`'s configuration: `HighLevelTrainConfig` (a `TrainConfig` in samples),
+"""`train highlevel`'s configuration: `HighLevelTrainConfig` (a `RunConfig` in samples),
 the presets (`PRESETS`; App. C.6 and C.4): ``offline`` lr 3e-4, replay 1M, 50 updates per 50
 samples, 5,000 warm-up samples, 1 environment; ``transfer`` lr 1e-4, replay 5M, 50 updates per
 300 samples, 10,000 warm-up samples, 5 environments; ``cpu`` the offline preset with 8 updates
@@ -20,7 +20,7 @@ from mocapkit.errors import UsageError
 from mocapkit.highlevel.integrations import INTEGRATION_CLASSES, INTEGRATIONS
 from mocapkit.highlevel.sac import SACConfig
 from mocapkit.highlevel.tasks import check_task_env, task_env_kwargs, task_family
-from mocapkit.train.config import TrainConfig, replace_config
+from mocapkit.train.config import RunConfig, replace_config
 from mocapkit.train.trainer import TrainedRun
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -61,11 +61,11 @@ INTEGRATION_SETTINGS: dict[str, frozenset[str]] = {
     name: cls.settings for name, cls in INTEGRATION_CLASSES.items()}
 """The settings each integration reads (the others must stay None)."""
 @dataclass
-class HighLevelTrainConfig(TrainConfig):
+class HighLevelTrainConfig(RunConfig):
     """`train highlevel` (see the module docstring). ``samples``, ``warmup_samples``,
-    ``update_every``, ``eval_every`` and ``log_every`` count environment samples; ``steps`` is
-    set to the optimiser updates the schedule makes (not a setting); ``checkpoint_every``,
-    ``val_clips``, ``num_workers``, ``grad_clip`` and ``warmup_steps`` are not used."""
+    ``update_every``, ``eval_every`` and ``log_every`` count environment samples; the run
+    checkpoints at every evaluation; ``planned_updates()`` is the optimiser updates the
+    schedule makes."""
 
     task: str = "antmaze-medium"  # antmaze-* | kitchen | a humanoid transfer task | gym:<id>
     preset: str = "offline"
@@ -78,7 +78,6 @@ class HighLevelTrainConfig(TrainConfig):
     updates: int = 50
     batch_size: int = 256
     lr: float = 3e-4
-    warmup_steps: int = 0
     device: str = "cpu"
     eval_every: int = 100_000  # samples between evaluations (0: at the end only)
     eval_episodes: int = 50
@@ -107,9 +106,18 @@ class HighLevelTrainConfig(TrainConfig):
     kind: typing.ClassVar[str] = "highlevel"
     large_work: typing.ClassVar[bool] = False  # small batches and one environment at a time
     draws_own_curves: typing.ClassVar[bool] = True  # evaluation curves against samples
+    step_unit: typing.ClassVar[str] = "environment samples"
+    RETIRED_SETTINGS: typing.ClassVar[frozenset[str]] = frozenset({
+        "steps", "warmup_steps", "lr_schedule", "lr_final_fraction", "grad_clip", "val_clips",
+        "checkpoint_every", "num_workers"})
+    """The `TrainConfig` settings that runs made while this class derived from it stored."""
+
+    def retired_keys(self) -> dict[str, Any]:
+        return {"steps": max(1, self.planned_updates()), "warmup_steps": 0,
+                "lr_schedule": "constant", "lr_final_fraction": 0.1, "grad_clip": None,
+                "val_clips": None, "checkpoint_every": 1000, "num_workers": 0}
 
     def __post_init__(self) -> None:
-        self.steps = max(1, self.planned_updates())
         super().__post_init__()
         task_family(self.task)
         check_fields(self, preset=one_of(*PRESETS), integration=one_of(*INTEGRATIONS),

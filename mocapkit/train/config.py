@@ -1,8 +1,11 @@
 """Typed trainer configurations (paper values as defaults) and their JSON form.
 
-Every trainer's config derives from `TrainConfig` (the fields the ``train`` commands share:
-``--steps --batch-size --lr --seed --device``, and ``--val-clips`` where a trainer splits its
-data) and nests its model config. A run writes the resolved config as ``RUN/config.json``
+Every run's config derives from `RunConfig` (what every run has: ``--batch-size --lr --seed
+--device``, threads, logging, evaluation, checkpoints kept). Every trainer of optimizer steps
+derives from `TrainConfig` (``--steps``, the learning-rate schedule, ``--val-clips`` where a
+trainer splits its data) and nests its model config; the high level, whose runs count
+environment samples, has a config of its own (`highlevel.config.HighLevelTrainConfig`). A run
+writes the resolved config as ``RUN/config.json``
 (`config_to_dict`, with a ``kind`` tag); `config_from_dict` rebuilds the dataclass and rejects
 unknown keys (`mocapkit.runs` maps every ``kind`` to its class).
 """
@@ -29,51 +32,75 @@ LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
-class TrainConfig:
-    """Settings of the generic training loop."""
+class RunConfig:
+    """What every run's config has. ``log_every`` and ``eval_every`` count the run's unit of
+    work (`step_unit`)."""
 
-    steps: int = 1000
     batch_size: int = 32
     lr: float = 3e-4  # Adam
-    warmup_steps: int = 100  # linear learning-rate warm-up from lr / warmup_steps
-    lr_schedule: str = "constant"  # after the warm-up: constant | cosine (to the final lr)
-    lr_final_fraction: float = 0.1  # cosine: the last step's lr over lr
-    grad_clip: float | None = None  # max global gradient norm (None: no clipping)
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
-    val_clips: str | None = None  # `splits.parse_val_clips` spec; None: deterministic 10 %
-    checkpoint_every: int = 1000  # steps between checkpoints (and at the end: final.pt)
     keep_checkpoints: int = 2  # step checkpoints kept besides final.pt
     log_every: int = 10  # steps between log.csv rows
     eval_every: int = 0  # steps between validation passes (0: only at the end)
-    num_workers: int = 0  # DataLoader worker processes for dataset batches
     threads: int = 0  # torch threads per process; 0: the thread rule (`mocapkit.threads`)
     threads_chosen: int | None = None  # what the thread rule chose when the run (re)started
 
-    kind: typing.ClassVar[str] = "train"
+    kind: typing.ClassVar[str] = "run"
     large_work: typing.ClassVar[bool] = True
     """Whether a step is large enough to use several threads (the thread rule)."""
     step_unit: typing.ClassVar[str] = "optimizer steps"
     """What a step is (the x axis of RUN/curves.png)."""
     draws_own_curves: typing.ClassVar[bool] = False
     """The trainer writes RUN/curves.png itself (else `train` draws it from log.csv)."""
+    RETIRED_SETTINGS: typing.ClassVar[frozenset[str]] = frozenset()
+    """Settings that older runs' config.json hold and the class no longer has: dropped when
+    read (`config_from_dict`), and back at their old values in `key_dict` (`retired_keys`), so
+    that old runs resume and old pipeline stages keep their keys."""
 
     def final_step(self) -> int:
         """The ``step`` a finished run's checkpoint records."""
-        return self.steps
+        raise NotImplementedError
+
+    def retired_keys(self) -> dict[str, Any]:
+        """The `RETIRED_SETTINGS` as every run before their retirement stored them."""
+        return {}
 
     def __post_init__(self) -> None:
-        check_fields(self, steps=at_least(1), batch_size=at_least(1), lr=above(0.0),
-                     warmup_steps=at_least(0), lr_schedule=one_of(*LR_SCHEDULES),
-                     lr_final_fraction=between(0.0, 1.0), grad_clip=optional(above(0.0)),
-                     device=one_of("auto", "cpu", "cuda"), checkpoint_every=at_least(1),
-                     keep_checkpoints=at_least(0), log_every=at_least(1),
-                     eval_every=at_least(0), num_workers=at_least(0), threads=at_least(0))
+        check_fields(self, batch_size=at_least(1), lr=above(0.0),
+                     device=one_of("auto", "cpu", "cuda"), keep_checkpoints=at_least(0),
+                     log_every=at_least(1), eval_every=at_least(0), threads=at_least(0))
 
     @property
     def samples_per_step(self) -> int:
         """Samples one process trains on per step (log.csv's samples/s counts these)."""
         return self.batch_size
+
+
+@dataclass
+class TrainConfig(RunConfig):
+    """Settings of the generic training loop (`loop.train_loop`), in optimizer steps."""
+
+    steps: int = 1000
+    warmup_steps: int = 100  # linear learning-rate warm-up from lr / warmup_steps
+    lr_schedule: str = "constant"  # after the warm-up: constant | cosine (to the final lr)
+    lr_final_fraction: float = 0.1  # cosine: the last step's lr over lr
+    grad_clip: float | None = None  # max global gradient norm (None: no clipping)
+    val_clips: str | None = None  # `splits.parse_val_clips` spec; None: deterministic 10 %
+    checkpoint_every: int = 1000  # steps between checkpoints (and at the end: final.pt)
+    num_workers: int = 0  # DataLoader worker processes for dataset batches
+
+    kind: typing.ClassVar[str] = "train"
+
+    def final_step(self) -> int:
+        return self.steps
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_fields(self, steps=at_least(1), warmup_steps=at_least(0),
+                     lr_schedule=one_of(*LR_SCHEDULES), lr_final_fraction=between(0.0, 1.0),
+                     grad_clip=optional(above(0.0)), checkpoint_every=at_least(1),
+                     num_workers=at_least(0))
 
 
 @dataclass
@@ -151,8 +178,10 @@ def key_dict(config: Any) -> dict[str, Any]:
     are still at the value they were added with (a class's ``ADDED_DEFAULTS``, nested configs
     too): what pipeline stage keys and resume checks compare, so that a new setting left at its
     default changes no key. Change such a setting's default later and the old value stays in
-    ``ADDED_DEFAULTS``: runs at the new default then differ, as they should."""
-    return _without_added(config, config_to_dict(config))
+    ``ADDED_DEFAULTS``: runs at the new default then differ, as they should. A class's retired
+    settings come back at their old values (`RunConfig.retired_keys`)."""
+    retired = config.retired_keys() if hasattr(config, "retired_keys") else {}
+    return {**retired, **_without_added(config, config_to_dict(config))}
 
 
 def _without_added(config: Any, data: dict[str, Any]) -> dict[str, Any]:
@@ -186,7 +215,9 @@ def _build(cls: type, data: dict[str, Any]) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls)}
     legacy = getattr(cls, "LEGACY_DEFAULTS", {})  # settings newer than the stored file
-    data = {**{k: v for k, v in legacy.items() if k not in data}, **data}
+    retired = getattr(cls, "RETIRED_SETTINGS", frozenset())  # settings older than the class
+    data = {**{k: v for k, v in legacy.items() if k not in data},
+            **{k: v for k, v in data.items() if k not in retired}}
     unknown = set(data) - fields
     if unknown:
         raise UsageError(f"{cls.__name__}: unknown settings {sorted(unknown)}")
