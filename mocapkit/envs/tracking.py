@@ -190,10 +190,7 @@ class TrackingEnv:
     def reset(self, env_ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Start an episode on humanoids ``env_ids`` (default every one) at a random
         reference state; every humanoid's observations."""
-        if env_ids is None:
-            clip_index, start = self._sample_starts(self.num_envs)
-            return self.reset_at(clip_index, start)
-        env_ids = np.asarray(env_ids, dtype=np.int64)
+        env_ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids, np.int64)
         self._start_episodes(env_ids, *self._sample_starts(len(env_ids)))
         return self._observe(self.physics.state)
 
