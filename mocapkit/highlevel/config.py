@@ -60,6 +60,13 @@ def default_preset(task: str) -> str:
 INTEGRATION_SETTINGS: dict[str, frozenset[str]] = {
     name: cls.settings for name, cls in INTEGRATION_CLASSES.items()}
 """The settings each integration reads (the others must stay None)."""
+_RETIRED_VALUES: dict[str, Any] = {
+    "warmup_steps": 0, "lr_schedule": "constant", "lr_final_fraction": 0.1, "grad_clip": None,
+    "val_clips": None, "checkpoint_every": 1000, "num_workers": 0}
+"""The values every high-level run stored for the retired settings (``steps``, the planned
+updates, aside)."""
+
+
 @dataclass
 class HighLevelTrainConfig(RunConfig):
     """`train highlevel` (see the module docstring). ``samples``, ``warmup_samples``,
@@ -107,15 +114,11 @@ class HighLevelTrainConfig(RunConfig):
     large_work: typing.ClassVar[bool] = False  # small batches and one environment at a time
     draws_own_curves: typing.ClassVar[bool] = True  # evaluation curves against samples
     step_unit: typing.ClassVar[str] = "environment samples"
-    RETIRED_SETTINGS: typing.ClassVar[frozenset[str]] = frozenset({
-        "steps", "warmup_steps", "lr_schedule", "lr_final_fraction", "grad_clip", "val_clips",
-        "checkpoint_every", "num_workers"})
+    RETIRED_SETTINGS: typing.ClassVar[frozenset[str]] = frozenset({"steps", *_RETIRED_VALUES})
     """The `TrainConfig` settings that runs made while this class derived from it stored."""
 
     def retired_keys(self) -> dict[str, Any]:
-        return {"steps": max(1, self.planned_updates()), "warmup_steps": 0,
-                "lr_schedule": "constant", "lr_final_fraction": 0.1, "grad_clip": None,
-                "val_clips": None, "checkpoint_every": 1000, "num_workers": 0}
+        return {"steps": max(1, self.planned_updates()), **_RETIRED_VALUES}
 
     def __post_init__(self) -> None:
         super().__post_init__()
