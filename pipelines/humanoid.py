@@ -111,6 +111,15 @@ def _sources_fingerprint(sources: Sequence[str]) -> list[tuple[str, str]]:
     return [(f.relative, f.sha256) for f in files]
 
 
+def _convert_settings(convert_config: ConvertConfig) -> dict:
+    """The conversion's settings without where the sources lie: their content is keyed by
+    `_sources_fingerprint`, so a moved folder keys the same (until 2026-12-24 the absolute
+    source paths were keyed too: the earlier key)."""
+    settings = convert_config.to_json()
+    settings.pop("sources")
+    return settings
+
+
 def stages(config: HumanoidConfig) -> list[Stage]:
     """The pipeline's stages for `runner.run_stages`, in order."""
     out = Path(config.out)
@@ -170,9 +179,11 @@ def stages(config: HumanoidConfig) -> list[Stage]:
         return sha256_file(RunDir(run).final_checkpoint)
 
     return [
-        Stage("convert", lambda: {"settings": convert_config.to_json(),
+        Stage("convert", lambda: {"settings": _convert_settings(convert_config),
                                   "sources": _sources_fingerprint(config.sources)},
-              run_convert_stage),
+              run_convert_stage,
+              earlier_keys=lambda: [{"settings": convert_config.to_json(),
+                                     "sources": _sources_fingerprint(config.sources)}]),
         Stage("train_vae", lambda: {"config": key_dict(config.vae_config()),
                                     "data": manifest_sha256(data)}, run_vae),
         Stage("encode", lambda: {"vae": checkpoint(vae), "data": manifest_sha256(data)},

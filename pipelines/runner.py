@@ -6,6 +6,12 @@ added later and left at its default changes none) and of the content hashes of i
 outputs of every finished stage; a re-run skips a stage whose key and outputs are unchanged and
 re-runs it (and so everything downstream, whose input hashes then change) otherwise, but only
 with ``force`` while later stages' outputs exist: never is finished work deleted.
+
+Outputs are recorded relative to DIR (``"version": 2``), so a pipeline folder moved elsewhere
+(a laptop's to a cluster) still finds them; version-1 files (paths as given, before
+2026-12-24) are upgraded on read. A stage whose key inputs changed form lists the forms older
+code keyed it by (``earlier_keys``): a record made under one counts as unchanged and is
+rewritten under today's key.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from mocapkit.fileio import read_json, sha256_json, write_json_atomic
 from mocapkit.train.run_dir import RunDir, load_checkpoint
 
 STATE_NAME = "pipeline.json"
+STATE_VERSION = 2
 
 
 @dataclass
@@ -33,6 +40,8 @@ class Stage:
     name: str
     key_inputs: Callable[[], Any]
     run: Callable[[], dict[str, str]]
+    earlier_keys: Callable[[], Sequence[Any]] = lambda: ()
+    """The key inputs in the forms older mocapkit computed them (see the module docstring)."""
 
 
 @dataclass
@@ -58,37 +67,71 @@ def run_stages(out: Path, stages: Sequence[Stage], selected: Sequence[str] | Non
         if unknown:
             raise UsageError(f"unknown stage(s) {', '.join(unknown)}; stages: {', '.join(names)}")
     state_path = out / STATE_NAME
-    state = read_json(state_path) if state_path.is_file() else {"stages": {}}
+    state = _read_state(state_path)
     outcomes = []
     for position, stage in enumerate(stages):
         recorded = state["stages"].get(stage.name)
+        outputs = _in_out(out, recorded["outputs"]) if recorded else {}
         if selected and stage.name not in selected:
-            outcomes.append(StageOutcome(stage.name, "not selected",
-                                         recorded["outputs"] if recorded else {}))
+            outcomes.append(StageOutcome(stage.name, "not selected", outputs))
             continue
         key = sha256_json(stage.key_inputs())
-        if recorded and recorded["key"] == key and all(
-                Path(p).exists() for p in recorded["outputs"].values()):
+        unchanged = recorded is not None and (recorded["key"] == key or recorded["key"] in {
+            sha256_json(earlier) for earlier in stage.earlier_keys()})
+        if unchanged and all(Path(p).exists() for p in outputs.values()):
             log(f"[{stage.name}] up to date, skipped")
-            outcomes.append(StageOutcome(stage.name, "skipped", recorded["outputs"]))
+            if recorded["key"] != key:
+                recorded["key"] = key
+                write_json_atomic(state_path, state)
+            outcomes.append(StageOutcome(stage.name, "skipped", outputs))
             continue
-        if recorded and recorded["key"] != key:
-            _protect_dependants(state, stage.name, names[position + 1:], force, log)
+        if recorded and not unchanged:
+            _protect_dependants(out, state, stage.name, names[position + 1:], force, log)
         log(f"[{stage.name}] running")
         outputs = stage.run()
-        state["stages"][stage.name] = {"key": key, "outputs": outputs}
+        state["stages"][stage.name] = {"key": key, "outputs": _relative_to(out, outputs)}
         write_json_atomic(state_path, state)
         outcomes.append(StageOutcome(stage.name, "ran", outputs))
     return outcomes
 
 
-def _protect_dependants(state: dict, name: str, later: Sequence[str], force: bool,
+def _read_state(path: Path) -> dict:
+    """pipeline.json, its outputs relative to its folder (a version-1 file's, recorded as
+    given, made relative where they lie inside it)."""
+    if not path.is_file():
+        return {"version": STATE_VERSION, "stages": {}}
+    state = read_json(path)
+    if state.get("version", 1) < STATE_VERSION:
+        for recorded in state["stages"].values():
+            recorded["outputs"] = _relative_to(path.parent, recorded["outputs"])
+        state["version"] = STATE_VERSION
+    return state
+
+
+def _relative_to(out: Path, outputs: dict[str, str]) -> dict[str, str]:
+    """Output paths inside ``out`` as relative POSIX paths; others as given."""
+    base = out.resolve()
+    relative = {}
+    for name, path in outputs.items():
+        try:
+            relative[name] = Path(path).resolve().relative_to(base).as_posix()
+        except ValueError:
+            relative[name] = str(path)
+    return relative
+
+
+def _in_out(out: Path, recorded: dict[str, str]) -> dict[str, str]:
+    """Recorded output paths as paths from here (relative ones are inside ``out``)."""
+    return {name: str(out / path) for name, path in recorded.items()}
+
+
+def _protect_dependants(out: Path, state: dict, name: str, later: Sequence[str], force: bool,
                         log: Callable[[str], None]) -> None:
     """Before stage ``name`` re-runs with a changed key: stop while later stages' recorded
     outputs exist, or with ``force`` move them aside and copy ``name``'s own aside."""
     def existing(stage: str) -> list[Path]:
         recorded = state["stages"].get(stage) or {"outputs": {}}
-        return [Path(p) for p in recorded["outputs"].values() if Path(p).exists()]
+        return [Path(p) for p in _in_out(out, recorded["outputs"]).values() if Path(p).exists()]
 
     dependants = [path for stage in later for path in existing(stage)]
     if not dependants:

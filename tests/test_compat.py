@@ -89,3 +89,34 @@ def test_an_old_highlevel_run_loads_acts_and_resumes_to_the_same_figures(legacy)
     assert metrics["samples"] == 60
     assert metrics["eval_return_mean"] == pytest.approx(float(expected["return_mean_60"]),
                                                         rel=1e-6)
+
+
+def test_an_old_pipeline_folder_skips_every_finished_stage_wherever_it_lies(tmp_path):
+    """tests/data/legacy/pipeline.tar.xz (make_legacy_pipeline.py): a `run humanoid` folder
+    through encode, unpacked somewhere else than it was made. Today's code, given the
+    folder's own config.json, skips all three stages; a changed setting is still noticed."""
+    import json
+    import tarfile
+
+    from mocapkit.errors import UsageError
+    from mocapkit.pipelines import humanoid
+    from mocapkit.sources.cmu import bundled_clip
+
+    with tarfile.open(LEGACY / "pipeline.tar.xz") as archive:
+        archive.extractall(tmp_path / "moved", filter="data")
+    source = tmp_path / "elsewhere" / "source"
+    source.mkdir(parents=True)
+    amc, asf = bundled_clip()
+    (source / "01_01.amc.gz").write_bytes(amc.read_bytes())
+    (source / "01.asf.gz").write_bytes(asf.read_bytes())
+    out = tmp_path / "moved" / "pipeline"
+    settings = {**json.loads((out / "config.json").read_text()),
+                "sources": [str(source)], "out": str(out)}
+    stages = ["convert", "train_vae", "encode"]
+    outcomes = humanoid.run(humanoid.HumanoidConfig(**settings), stages, log=lambda _: None)
+    assert [o.status for o in outcomes][:3] == ["skipped"] * 3
+    assert outcomes[0].outputs == {"data": str(out / "data")}
+
+    changed = {**settings, "vae": {**settings["vae"], "steps": 3}}
+    with pytest.raises(UsageError, match=r"\[train_vae\] its settings or inputs changed"):
+        humanoid.run(humanoid.HumanoidConfig(**changed), stages, log=lambda _: None)

@@ -521,3 +521,41 @@ def test_a_changed_stage_with_dependants_stops_and_force_moves_them_aside(tmp_pa
     assert (tmp_path / "first.replaced-1" / "made_with").read_text() == "1"  # a copy
     assert (tmp_path / "second.replaced-1" / "made_with").read_text() == "1"  # moved
     assert (tmp_path / "second" / "made_with").read_text() == "2"
+
+
+def test_a_moved_pipeline_folder_and_an_old_key_form_still_skip(tmp_path):
+    """pipeline.json records outputs relative to its folder, so a moved folder skips; a
+    version-1 file (outputs as given) is upgraded; a record made under an earlier key form
+    counts as unchanged and is rewritten under today's key."""
+    from mocapkit.fileio import read_json, sha256_json, write_json_atomic
+    from mocapkit.pipelines.runner import STATE_NAME, Stage, run_stages
+
+    def stages(out, key: dict, earlier=()) -> list[Stage]:
+        def run():
+            (out / "made").mkdir(exist_ok=True)
+            return {"made": str(out / "made")}
+        return [Stage("make", lambda: key, run, earlier_keys=lambda: earlier)]
+
+    here = tmp_path / "here"
+    assert run_stages(here, stages(here, {"a": 1}), log=lambda _: None)[0].status == "ran"
+    assert read_json(here / STATE_NAME)["stages"]["make"]["outputs"] == {"made": "made"}
+    there = tmp_path / "there"
+    here.rename(there)
+    outcome = run_stages(there, stages(there, {"a": 1}), log=lambda _: None)[0]
+    assert outcome.status == "skipped" and outcome.outputs == {"made": str(there / "made")}
+
+    # a version-1 file, its output recorded as given, keyed by an earlier form
+    write_json_atomic(there / STATE_NAME, {"stages": {"make": {
+        "key": sha256_json({"a": 1, "where": str(there)}),
+        "outputs": {"made": str(there / "made")}}}})
+    assert run_stages(there, stages(there, {"a": 1}), log=lambda _: None)[0].status == "ran"
+    write_json_atomic(there / STATE_NAME, {"stages": {"make": {
+        "key": sha256_json({"a": 1, "where": str(there)}),
+        "outputs": {"made": str(there / "made")}}}})
+    (there / "made" / "kept").write_text("")
+    outcome = run_stages(there, stages(there, {"a": 1}, [{"a": 1, "where": str(there)}]),
+                         log=lambda _: None)[0]
+    assert outcome.status == "skipped" and (there / "made" / "kept").exists()
+    state = read_json(there / STATE_NAME)
+    assert state["version"] == 2 and state["stages"]["make"] == {
+        "key": sha256_json({"a": 1}), "outputs": {"made": "made"}}
