@@ -655,6 +655,7 @@ def test_rollout_replays_the_final_evaluation_and_draws_the_paths(antmaze, tmp_p
     # a shorter cap: 10 steps per episode, 11 points per path (the start included)
     records: list = []
     from mocapkit.highlevel.evaluation import evaluate
+    from mocapkit.highlevel.tasks import ANTMAZE_XY
     from mocapkit.highlevel.trainer import build_integration, build_task
 
     trained = load_run(run)
@@ -665,10 +666,12 @@ def test_rollout_replays_the_final_evaluation_and_draws_the_paths(antmaze, tmp_p
         evaluate(config, task, trained.model,
                  lambda envs: build_integration(config, data.prior, envs, True),
                  torch.device("cpu"), records)
+        start = task.reset([0], [0])[0, ANTMAZE_XY]  # episode 0 resets with seed 0
     finally:
         task.close()
     (record,) = records
     assert record["xy"].shape == (11, 2) and record["steps"] == 10
+    np.testing.assert_array_equal(record["xy"][0], start)  # the start, not where it ended
     steps = np.linalg.norm(np.diff(record["xy"], axis=0), axis=1)
     assert 0 < steps.max() < 0.5  # the ant moves, by less than 0.5 m per 0.05 s step
     assert np.linalg.norm(record["goal"]) > 0 and np.all(np.abs(record["goal"]) < 20)

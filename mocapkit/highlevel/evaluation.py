@@ -50,7 +50,7 @@ def evaluate(config: HighLevelTrainConfig, task: VectorTask, learner: SACLearner
         steps = np.zeros(count, np.int64)
         success = np.zeros(count, bool)
         if records is not None and task.draws_paths:
-            paths = {int(env): [task.stack[env, -1, XY]] for env in wave}
+            paths = {int(env): [task.stack[env, -1, XY].copy()] for env in wave}  # not a view
         while active.any():
             raise_if_pending()
             stacks = torch.as_tensor(task.stacks(), device=device)
