@@ -77,19 +77,26 @@ def v2020_model():
     return v2020.shared_model()
 
 
+def bundled_cmu_source(folder: Path) -> Path:
+    """``folder`` (made) holding the bundled CMU clip as a `convert` source: 01_01.amc.gz and
+    01.asf.gz."""
+    from mocapkit.sources.cmu import bundled_clip
+
+    amc, asf = bundled_clip()
+    folder.mkdir(parents=True)
+    (folder / "01_01.amc.gz").write_bytes(amc.read_bytes())
+    (folder / "01.asf.gz").write_bytes(asf.read_bytes())
+    return folder
+
+
 @pytest.fixture(scope="session")
 def humanoid_models(tmp_path_factory) -> Path:
     """Quickstart-size VAE, prior and low level on the bundled CMU clip (``RUN/vae``,
     ``RUN/prior``, ``RUN/lowlevel``; `mocapkit.pipelines.humanoid`), built once per session."""
     from mocapkit.pipelines import humanoid
-    from mocapkit.sources.cmu import bundled_clip
 
     root = tmp_path_factory.mktemp("humanoid_models")
-    amc, asf = bundled_clip()
-    source = root / "source"
-    source.mkdir()
-    (source / "01_01.amc.gz").write_bytes(amc.read_bytes())
-    (source / "01.asf.gz").write_bytes(asf.read_bytes())
+    source = bundled_cmu_source(root / "source")
     tiny = {"vae": {"steps": 4, "batch_size": 4, "window": 32, "model.channels": 16},
             "prior": {"steps": 3, "batch_size": 4, "model.seq_len": 64, "model.d_model": 32,
                       "model.num_layers": 1},

@@ -15,6 +15,8 @@ from mocapkit.runs import load_run
 from mocapkit.shards.dataset import Dataset
 from mocapkit.shards.validate import validate
 
+from conftest import bundled_cmu_source
+
 LEGACY = Path(__file__).parent / "data" / "legacy"
 
 
@@ -100,15 +102,10 @@ def test_an_old_pipeline_folder_skips_every_finished_stage_wherever_it_lies(tmp_
 
     from mocapkit.errors import UsageError
     from mocapkit.pipelines import humanoid
-    from mocapkit.sources.cmu import bundled_clip
 
     with tarfile.open(LEGACY / "pipeline.tar.xz") as archive:
         archive.extractall(tmp_path / "moved", filter="data")
-    source = tmp_path / "elsewhere" / "source"
-    source.mkdir(parents=True)
-    amc, asf = bundled_clip()
-    (source / "01_01.amc.gz").write_bytes(amc.read_bytes())
-    (source / "01.asf.gz").write_bytes(asf.read_bytes())
+    source = bundled_cmu_source(tmp_path / "elsewhere" / "source")
     out = tmp_path / "moved" / "pipeline"
     settings = {**json.loads((out / "config.json").read_text()),
                 "sources": [str(source)], "out": str(out)}

@@ -11,9 +11,9 @@ from mocapkit.cli.app import app
 from mocapkit.errors import UsageError
 from mocapkit.pipelines import humanoid
 from mocapkit.shards.dataset import Dataset
-from mocapkit.sources.cmu import bundled_clip
 
 from cli_helpers import assert_picture
+from conftest import bundled_cmu_source
 
 runner = CliRunner()
 TINY = {"vae": {"steps": 4, "batch_size": 4, "window": 32, "checkpoint_every": 2,
@@ -27,12 +27,7 @@ TINY = {"vae": {"steps": 4, "batch_size": 4, "window": 32, "checkpoint_every": 2
 
 @pytest.fixture
 def source(tmp_path):
-    amc, asf = bundled_clip()
-    folder = tmp_path / "source"
-    folder.mkdir()
-    (folder / "01_01.amc.gz").write_bytes(amc.read_bytes())
-    (folder / "01.asf.gz").write_bytes(asf.read_bytes())
-    return folder
+    return bundled_cmu_source(tmp_path / "source")
 
 
 def test_pipeline_runs_every_stage_then_skips_them(source, tmp_path):
