@@ -178,12 +178,12 @@ def stages(config: HumanoidConfig) -> list[Stage]:
     def checkpoint(run: Path) -> str:
         return sha256_file(RunDir(run).final_checkpoint)
 
+    def convert_key(settings: dict) -> dict:
+        return {"settings": settings, "sources": _sources_fingerprint(config.sources)}
+
     return [
-        Stage("convert", lambda: {"settings": _convert_settings(convert_config),
-                                  "sources": _sources_fingerprint(config.sources)},
-              run_convert_stage,
-              earlier_keys=lambda: [{"settings": convert_config.to_json(),
-                                     "sources": _sources_fingerprint(config.sources)}]),
+        Stage("convert", lambda: convert_key(_convert_settings(convert_config)),
+              run_convert_stage, earlier_keys=lambda: [convert_key(convert_config.to_json())]),
         Stage("train_vae", lambda: {"config": key_dict(config.vae_config()),
                                     "data": manifest_sha256(data)}, run_vae),
         Stage("encode", lambda: {"vae": checkpoint(vae), "data": manifest_sha256(data)},
